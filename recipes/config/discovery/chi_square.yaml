@@ -1,0 +1,6 @@
+every_episodes: 10
+window: 4000          # most recent transitions used by each discovery
+eta: 0.01
+test: conditional     # conditional | marginal (the paper's)
+min_samples: 20
+offline_episodes: 100 # random-policy episodes for graph_mode=offline

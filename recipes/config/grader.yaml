@@ -1,0 +1,32 @@
+# GRADER on Chemistry (paper Algorithm 1). Override any key on the command line, e.g.
+#   python recipes/grader.py env.num_objects=10 env.graph=collider seed=3 train_episodes=200
+defaults:
+  - env: chemistry
+  - model: gru
+  - planner: random_shooting
+  - discovery: chi_square
+  - collector: episodes
+  - logger: offline
+  - _self_
+
+seed: 0
+device: cpu
+# discovered (default) | full (a truly full graph) | true (oracle) | offline (discovered once from
+# random-policy data, then frozen) | random_policy (no model: uniform actions, for contrast)
+graph_mode: discovered
+train_episodes: 200
+eval:
+  every_episodes: 20        # periodic test on the test split (learning curve)
+  episodes: 20              # test episodes per periodic test
+  final_episodes: 200       # test episodes of the final success rate
+progress_bar: true
+run_dir: ${hydra:runtime.output_dir}
+
+hydra:
+  run:
+    dir: runs/grader/${env.name}-${env.setting}-n${env.num_objects}-${env.graph}/${graph_mode}/seed${seed}-${now:%Y%m%d-%H%M%S}
+  sweep:
+    dir: runs/grader/multirun-${now:%Y%m%d-%H%M%S}
+    subdir: ${env.name}-${env.setting}-n${env.num_objects}-${env.graph}-${graph_mode}-seed${seed}
+  job:
+    chdir: false

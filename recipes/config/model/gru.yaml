@@ -1,0 +1,6 @@
+hidden_size: 32       # paper's table for Chemistry (the authors' code: 64)
+lr: 0.001
+batch_size: 256
+buffer_size: 4000
+epochs: 20            # passes over the buffer after each collected batch (~ one episode)
+max_optim_steps: 64   # cap on gradient steps per batch (see README, "Protocol")

@@ -1,0 +1,302 @@
+"""GRADER (Ding et al., NeurIPS 2022, Algorithm 1) assembled from TorchRL components.
+
+    python recipes/grader.py                                   # Chemistry, 5 objects, chain, setting I
+    python recipes/grader.py env.num_objects=10 env.graph=collider seed=1
+    python recipes/grader.py graph_mode=full                   # ablation: a truly full graph
+    python recipes/grader.py --multirun seed=0,1,2,3,4          # several seeds
+
+Loop (one TorchRL ``Trainer`` iteration per collected batch of ``env.max_steps`` frames, about
+one episode):
+
+1. act in the real env with epsilon-greedy random-shooting MPC in the learned world model
+   (uniform actions for the first ``collector.init_random_frames`` transitions);
+2. every ``discovery.every_episodes`` finished episodes, re-estimate the causal graph from the
+   most recent ``discovery.window`` transitions and update the shared graph in place;
+3. fit the world model on the replay buffer (``model.epochs`` passes, at most
+   ``model.max_optim_steps`` gradient steps per batch);
+4. every ``eval.every_episodes`` episodes, test the greedy planner on the test split.
+
+The run folder (printed at the end) holds ``summary.json``, ``graph.json`` / ``graph.png``
+(discovered vs true), ``curves.csv`` / ``curves.png``, the CSV logs and the W&B (offline) files.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import pathlib
+import random
+import sys
+import time
+
+import hydra
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import GymEnv, TransformedEnv
+from torchrl.record.loggers import CSVLogger, WandbLogger
+from torchrl.trainers import ReplayBufferTrainer, Trainer
+
+import grader_envs  # noqa: F401  (registers the grader/ envs)
+from torchrl_grader import (
+    CausalDiscoveryHook,
+    CausalGraph,
+    CausalMaskTransform,
+    CausalModelEnv,
+    CausalWorldModel,
+    CausalWorldModelLoss,
+    RandomShootingPlanner,
+    discover,
+)
+from torchrl_grader.modules import EpsilonGreedyPlanner
+from torchrl_grader.record import MultiLogger
+from torchrl_grader.trainers import EvaluationHook, evaluate_success
+
+log = logging.getLogger("grader")
+
+GRAPH_MODES = ("discovered", "full", "true", "offline", "random_policy")
+
+
+def validate(cfg: DictConfig) -> None:
+    """Start-up checks with messages naming the key and the allowed values."""
+    if cfg.graph_mode not in GRAPH_MODES:
+        raise ValueError(f"graph_mode={cfg.graph_mode!r} is not one of {GRAPH_MODES}.")
+    if cfg.planner.reward not in ("dense", "sparse"):
+        raise ValueError(f"planner.reward={cfg.planner.reward!r} is not one of ('dense', 'sparse').")
+    if cfg.train_episodes < 1:
+        raise ValueError(f"train_episodes must be >= 1, got {cfg.train_episodes}.")
+    if cfg.device != "cpu" and not torch.cuda.is_available() and not str(cfg.device).startswith("cpu"):
+        raise ValueError(f"device={cfg.device!r} was asked for, but torch sees no CUDA device.")
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def make_env(cfg: DictConfig, split: str, graph: CausalGraph | None, seed: int):
+    kwargs = {k: v for k, v in OmegaConf.to_container(cfg.env).items() if k not in ("name", "id")}
+    base = GymEnv(cfg.env.id, split=split, **kwargs)
+    base.set_seed(seed)
+    return TransformedEnv(base, CausalMaskTransform(graph)) if graph is not None else base
+
+
+def random_episodes_data(env, episodes: int, max_steps: int):
+    """Transitions of ``episodes`` uniform-random episodes (for graph_mode=offline)."""
+    trajs = [env.rollout(max_steps, break_when_any_done=True) for _ in range(episodes)]
+    return torch.cat(trajs, 0)
+
+
+def train(cfg: DictConfig) -> dict:
+    validate(cfg)
+    t_start = time.perf_counter()
+    run_dir = pathlib.Path(cfg.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    seed_everything(cfg.seed)
+    device = torch.device(cfg.device)
+
+    probe = make_env(cfg, "train", None, cfg.seed)
+    base = probe.unwrapped if hasattr(probe, "unwrapped") else probe._env.unwrapped
+    layout, true_graph = base.node_layout, base.true_graph
+    nominal_graph = getattr(base, "nominal_graph", None)
+    probe.close()
+
+    if cfg.graph_mode == "true":
+        graph = true_graph.clone()
+    else:
+        graph = CausalGraph.full(layout)  # "discovered" starts from no assumption until the first discovery
+    train_env = make_env(cfg, "train", graph, cfg.seed)
+    test_env = make_env(cfg, "test", graph, cfg.seed + 10_000)
+    max_steps = cfg.env.max_steps
+
+    loggers = []
+    if cfg.logger.csv:
+        loggers.append(CSVLogger(exp_name="csv", log_dir=str(run_dir)))
+    if cfg.logger.wandb:
+        loggers.append(
+            WandbLogger(
+                exp_name=run_dir.name, offline=cfg.logger.wandb_mode != "online", save_dir=str(run_dir),
+                project=cfg.logger.project, config=OmegaConf.to_container(cfg, resolve=True),
+            )
+        )
+    logger = MultiLogger(loggers)
+
+    world_model = CausalWorldModel(layout, graph, hidden_size=cfg.model.hidden_size).to(device)
+    model_env = CausalModelEnv(world_model, action_spec=train_env.action_spec, reward_type=cfg.planner.reward, device=device)
+    planner = RandomShootingPlanner(model_env, cfg.planner.horizon, cfg.planner.num_candidates, gamma=cfg.planner.gamma)
+
+    if cfg.graph_mode == "random_policy":
+        test_policy = None  # env.rollout without a policy takes uniform actions
+        history: list[dict] = []
+        env_steps = 0
+    else:
+        if cfg.graph_mode == "offline":
+            data = random_episodes_data(train_env, cfg.discovery.offline_episodes, max_steps)
+            graph.update_(discover(data, layout, eta=cfg.discovery.eta, test=cfg.discovery.test,
+                                   min_samples=cfg.discovery.min_samples))
+            log.info("offline graph from %d random transitions: %d edges", data.numel(), graph.num_edges)
+        history, env_steps = run_training(cfg, train_env, test_env, world_model, planner, graph, true_graph, logger, device)
+        test_policy = planner
+
+    log.info("final test: %d episodes on the test split", cfg.eval.final_episodes)
+    final = evaluate_success(test_env, test_policy, cfg.eval.final_episodes, max_steps=max_steps,
+                             progress=_progress_printer(cfg.eval.final_episodes, cfg.progress_bar))
+    summary = write_outputs(cfg, run_dir, final, graph, true_graph, nominal_graph, history, env_steps,
+                            time.perf_counter() - t_start)
+    logger.log_metrics({"final/success_rate": final["success_rate"], "final/shd": summary.get("shd", float("nan"))},
+                       step=env_steps)
+    logger.shutdown()
+    train_env.close()
+    test_env.close()
+    return summary
+
+
+def run_training(cfg, train_env, test_env, world_model, planner, graph, true_graph, logger, device):
+    max_steps = cfg.env.max_steps
+    loss_module = CausalWorldModelLoss(world_model)
+    optimizer = torch.optim.Adam(world_model.parameters(), lr=cfg.model.lr)
+    policy = EpsilonGreedyPlanner(planner, eps=cfg.planner.epsilon)
+    total_frames = cfg.train_episodes * max_steps
+    collector = Collector(
+        train_env, policy, frames_per_batch=cfg.collector.frames_per_batch, total_frames=total_frames,
+        init_random_frames=cfg.collector.init_random_frames, device=device,
+    )
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.model.buffer_size), batch_size=cfg.model.batch_size)
+    trainer = Trainer(
+        collector=collector, total_frames=total_frames, frame_skip=1, optim_steps_per_batch=1,
+        loss_module=loss_module, optimizer=optimizer, logger=logger, progress_bar=cfg.progress_bar,
+        log_interval=0, save_trainer_interval=10**12,
+    )
+    rb_hook = ReplayBufferTrainer(buffer, batch_size=cfg.model.batch_size)
+    trainer.register_op("batch_process", rb_hook.extend)
+    trainer.register_op("process_optim_batch", rb_hook.sample)
+
+    def schedule_epochs():
+        # "epochs" passes over the buffer after each batch, capped (the Trainer reads this attribute
+        # at the start of every optimisation phase).
+        steps = math.ceil(cfg.model.epochs * len(buffer) / cfg.model.batch_size)
+        trainer.optim_steps_per_batch = max(1, min(cfg.model.max_optim_steps, steps))
+
+    trainer.register_op("pre_optim_steps", schedule_epochs)
+
+    discovery = None
+    if cfg.graph_mode == "discovered":
+        discovery = CausalDiscoveryHook(
+            buffer, graph, every_episodes=cfg.discovery.every_episodes, window=cfg.discovery.window,
+            eta=cfg.discovery.eta, test=cfg.discovery.test, min_samples=cfg.discovery.min_samples,
+            true_graph=true_graph,
+        )
+        discovery.register(trainer)
+
+    def graph_metrics():
+        m = graph.metrics(true_graph)
+        return {"shd": float(m["shd"]), "f1": m["f1"]}
+
+    evaluation = EvaluationHook(test_env, planner, every_episodes=cfg.eval.every_episodes,
+                                num_episodes=cfg.eval.episodes, max_steps=max_steps, extra=graph_metrics)
+    evaluation.register(trainer)
+
+    episodes = {"n": 0}
+
+    def stop_after_episodes(batch):
+        episodes["n"] += int(batch.get(("next", "done")).sum())
+        if episodes["n"] >= cfg.train_episodes:
+            trainer.request_stop(f"{cfg.train_episodes} training episodes done")
+        return {"episodes": float(episodes["n"]), "shd": float(graph.metrics(true_graph)["shd"]), "log_pbar": True}
+
+    trainer.register_op("pre_steps_log", stop_after_episodes)
+    trainer.train()
+    return evaluation.history, evaluation.env_steps
+
+
+def _progress_printer(total: int, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc="final test", leave=True, file=sys.stderr)
+
+    def update(done: int, rate: float):
+        bar.update(1)
+        bar.set_postfix(success=f"{rate:.3f}")
+        if done == total:
+            bar.close()
+
+    return update
+
+
+def write_outputs(cfg, run_dir, final, graph, true_graph, nominal_graph, history, env_steps, wall_time):
+    metrics = graph.metrics(true_graph)
+    summary = {
+        "method": "grader",
+        "graph_mode": cfg.graph_mode,
+        "env": f"{cfg.env.name}-{cfg.env.setting}",
+        "seed": cfg.seed,
+        "success_rate": final["success_rate"],
+        "success_sem": final["success_sem"],
+        "test_episodes": cfg.eval.final_episodes,
+        "mean_episode_length": final["episode_length"],
+        "shd": metrics["shd"],
+        "precision": metrics["precision"],
+        "recall": metrics["recall"],
+        "f1": metrics["f1"],
+        "accuracy": metrics["accuracy"],
+        "graph_edges": graph.num_edges,
+        "true_graph_edges": true_graph.num_edges,
+        "env_steps": env_steps,
+        "wall_time_s": round(wall_time, 1),
+        "config": OmegaConf.to_container(cfg, resolve=False),
+    }
+    if nominal_graph is not None:
+        summary["shd_nominal"] = graph.metrics(nominal_graph)["shd"]
+    summary["config"].pop("run_dir", None)
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=1, sort_keys=True))
+    graph.save_json(run_dir / "graph.json")
+    true_graph.save_json(run_dir / "true_graph.json")
+    graph.save_picture(run_dir / "graph.png", true_graph)
+    if history:
+        keys = list(history[0].keys())
+        lines = [",".join(keys)] + [",".join(f"{p[k]:g}" for k in keys) for p in history]
+        (run_dir / "curves.csv").write_text("\n".join(lines) + "\n")
+        _plot_curves(history, run_dir / "curves.png")
+    return summary
+
+
+def _plot_curves(history, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3))
+    x = [p["env_steps"] for p in history]
+    ax.plot(x, [p["test_success"] for p in history], label="test success")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("test success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax2 = ax.twinx()
+    ax2.plot(x, [p["shd"] for p in history], color="tab:red", linestyle="--", label="SHD")
+    ax2.set_ylabel("SHD", color="tab:red")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+@hydra.main(version_base="1.3", config_path="config", config_name="grader")
+def main(cfg: DictConfig) -> None:
+    summary = train(cfg)
+    print(
+        f"\nGRADER on {summary['env']} ({cfg.env.num_objects} objects, {cfg.env.graph}), graph_mode={cfg.graph_mode}, seed={cfg.seed}\n"
+        f"  success rate: {summary['success_rate']:.3f} over {summary['test_episodes']} test episodes\n"
+        f"  discovered graph: SHD {summary['shd']} vs the true graph "
+        f"(precision {summary['precision']:.2f}, recall {summary['recall']:.2f}, F1 {summary['f1']:.2f}); "
+        f"{summary['graph_edges']} edges\n"
+        f"  run folder: {cfg.run_dir}\n"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,190 @@
+"""A TorchRL model-based env that steps a :class:`CausalWorldModel` with a goal-conditioned reward."""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Categorical, Composite, MultiOneHot, OneHot, TensorSpec, Unbounded
+from torchrl.envs.model_based import ModelBasedEnvBase
+
+from ..graph import NodeLayout
+from ..modules.world_model import CausalWorldModel
+
+__all__ = ["CausalModelEnv", "goal_match"]
+
+REWARD_TYPES = ("dense", "sparse")
+
+
+def goal_match(achieved: torch.Tensor, desired: torch.Tensor, layout_nodes, tolerance: float = 0.05) -> torch.Tensor:
+    """Per-node match ``[*batch, n_nodes]`` of two flat goal vectors laid out as ``layout_nodes``.
+
+    A categorical node matches when both one-hot blocks have the same argmax; a continuous node when
+    every coordinate is within ``tolerance``.
+    """
+    out, start = [], 0
+    for nd in layout_nodes:
+        a, d = achieved[..., start:start + nd.size], desired[..., start:start + nd.size]
+        start += nd.size
+        if nd.is_categorical:
+            out.append(a.argmax(-1) == d.argmax(-1))
+        else:
+            out.append(((a - d).abs() <= tolerance).all(-1))
+    return torch.stack(out, -1)
+
+
+def action_spec_from_layout(layout: NodeLayout) -> TensorSpec:
+    """Action spec of a layout: ``OneHot`` for one categorical node, ``MultiOneHot`` for several,
+    ``Unbounded`` for continuous nodes."""
+    if layout.all_categorical and layout.action:
+        sizes = [nd.size for nd in layout.action]
+        return OneHot(sizes[0]) if len(sizes) == 1 else MultiOneHot(sizes)
+    return Unbounded(layout.action_dim)
+
+
+class CausalModelEnv(ModelBasedEnvBase):
+    """Imagined env: world-model transitions and a goal-conditioned reward from predicted states.
+
+    Starts from real observations: :meth:`reset` takes a tensordict holding ``"observation"`` and
+    ``"desired_goal"`` (e.g. the current tensordict of the real env) and keeps the desired goal fixed
+    through the imagined rollout. Not batch-locked: any batch shape works, which is what planners
+    need.
+
+    At each step the world model predicts the next observation, the achieved goal is read from it
+    (``goal_nodes``), and
+
+    * ``reward_type="dense"`` (default): reward = ``-(share of goal nodes not matched)``, so a
+      planner is guided towards the goal, and 0 once it is reached;
+    * ``reward_type="sparse"``: reward = 1 when every goal node matches, else 0 (the real env's);
+
+    ``done`` / ``terminated`` are set when every goal node matches.
+
+    Args:
+        world_model (CausalWorldModel): the transition model.
+
+    Keyword Args:
+        action_spec (TensorSpec, optional): the real env's action spec (default: built from the
+            layout: ``OneHot`` / ``MultiOneHot`` / ``Unbounded``).
+        goal_nodes (sequence of str, optional): names of the state nodes forming the goal, in the
+            goal vector's order. Default: every state node (goal = full state).
+        reward_type (str): ``"dense"`` or ``"sparse"``.
+        goal_tolerance (float): per-coordinate tolerance for continuous goal nodes.
+        device (torch.device, optional): device of the env.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_grader import CausalGraph, CausalModelEnv, CausalWorldModel, Node, NodeLayout
+        >>> layout = NodeLayout([Node("a", 2), Node("b", 2)], [Node("u", 4)])
+        >>> env = CausalModelEnv(CausalWorldModel(layout, CausalGraph.full(layout), hidden_size=8))
+        >>> start = TensorDict({"observation": torch.tensor([1., 0., 1., 0.]).expand(5, 4),
+        ...                     "desired_goal": torch.tensor([0., 1., 0., 1.]).expand(5, 4)}, [5])
+        >>> td = env.rollout(3, auto_reset=False, tensordict=env.reset(start), break_when_any_done=False)
+        >>> td["next", "reward"].shape
+        torch.Size([5, 3, 1])
+    """
+
+    def __init__(
+        self,
+        world_model: CausalWorldModel,
+        *,
+        action_spec: TensorSpec | None = None,
+        goal_nodes: Sequence[str] | None = None,
+        reward_type: str = "dense",
+        goal_tolerance: float = 0.05,
+        device: torch.device | str | None = None,
+    ):
+        if not isinstance(world_model, CausalWorldModel):
+            raise TypeError(f"CausalModelEnv expects a CausalWorldModel, got {type(world_model).__name__}.")
+        if reward_type not in REWARD_TYPES:
+            raise ValueError(f"Unknown reward_type {reward_type!r}; expected one of {REWARD_TYPES}.")
+        if device is None:
+            device = next(world_model.parameters()).device
+        super().__init__(world_model, device=device, batch_size=torch.Size([]))
+        layout = world_model.layout
+        self.layout = layout
+        self.reward_type = reward_type
+        self.goal_tolerance = goal_tolerance
+        names = layout.state_names
+        goal_nodes = list(names if goal_nodes is None else goal_nodes)
+        unknown = [g for g in goal_nodes if g not in names]
+        if unknown:
+            raise ValueError(f"goal_nodes {unknown} are not state nodes of the layout ({names}).")
+        self.goal_nodes = goal_nodes
+        self._goal_node_objs = [layout.state[names.index(g)] for g in goal_nodes]
+        slices = layout.state_slices()
+        goal_cols = torch.cat([torch.arange(slices[names.index(g)].start, slices[names.index(g)].stop) for g in goal_nodes])
+        self._goal_cols = goal_cols.to(self.device)
+        goal_dim = int(goal_cols.numel())
+        obs_spec = Unbounded(layout.state_dim, device=self.device)
+        goal_spec = Unbounded(goal_dim, device=self.device)
+        self.observation_spec = Composite(
+            observation=obs_spec, achieved_goal=goal_spec, desired_goal=goal_spec.clone(), device=self.device
+        )
+        # The desired goal is part of the state: it is carried from step to step unchanged.
+        self.state_spec = Composite(desired_goal=goal_spec.clone(), device=self.device)
+        spec = action_spec if action_spec is not None else action_spec_from_layout(layout)
+        self.action_spec = spec.clone().to(self.device)
+        self.reward_spec = Unbounded(1, device=self.device)
+        self.done_spec = Composite(
+            done=Categorical(2, (1,), dtype=torch.bool, device=self.device),
+            terminated=Categorical(2, (1,), dtype=torch.bool, device=self.device),
+            device=self.device,
+        )
+
+    def achieved_goal(self, observation: torch.Tensor) -> torch.Tensor:
+        return observation.index_select(-1, self._goal_cols)
+
+    def _outcome(self, achieved: torch.Tensor, desired: torch.Tensor):
+        match = goal_match(achieved, desired, self._goal_node_objs, self.goal_tolerance)
+        done = match.all(-1, keepdim=True)
+        if self.reward_type == "dense":
+            reward = match.float().mean(-1, keepdim=True) - 1.0
+        else:
+            reward = done.float()
+        return reward, done
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        if tensordict is None or "observation" not in tensordict.keys() or "desired_goal" not in tensordict.keys():
+            raise ValueError(
+                "CausalModelEnv starts from real observations: reset(tensordict) needs 'observation' and "
+                "'desired_goal' (e.g. the current tensordict of the real env)."
+            )
+        obs = tensordict.get("observation")
+        desired = tensordict.get("desired_goal")
+        _, done = self._outcome(self.achieved_goal(obs), desired)
+        return TensorDict(
+            {
+                "observation": obs,
+                "achieved_goal": self.achieved_goal(obs),
+                "desired_goal": desired,
+                "done": torch.zeros_like(done),
+                "terminated": torch.zeros_like(done),
+            },
+            batch_size=tensordict.batch_size,
+            device=self.device,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs = tensordict.get("observation")
+        action = tensordict.get("action")
+        desired = tensordict.get("desired_goal")
+        next_obs = self.world_model.predict(obs, action)
+        achieved = self.achieved_goal(next_obs)
+        reward, done = self._outcome(achieved, desired)
+        return TensorDict(
+            {
+                "observation": next_obs,
+                "achieved_goal": achieved,
+                "desired_goal": desired,
+                "reward": reward,
+                "done": done,
+                "terminated": done.clone(),
+            },
+            batch_size=tensordict.batch_size,
+            device=self.device,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        # Stateless: the world model is deterministic given its inputs.
+        return None

@@ -1,0 +1,3 @@
+from .world_model_loss import CausalWorldModelLoss
+
+__all__ = ["CausalWorldModelLoss"]

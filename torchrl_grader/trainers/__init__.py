@@ -1,0 +1,4 @@
+from .evaluation import EvaluationHook, evaluate_success
+from .hooks import CausalDiscoveryHook
+
+__all__ = ["CausalDiscoveryHook", "EvaluationHook", "evaluate_success"]

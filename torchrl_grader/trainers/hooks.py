@@ -1,0 +1,162 @@
+"""Trainer hook that re-runs causal discovery on recent replay data (paper, Algorithm 1)."""
+from __future__ import annotations
+
+import logging
+from typing import Any, Callable
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+from torchrl.trainers import TrainerHookBase
+
+from ..discovery import DEFAULT_TEST, discover
+from ..graph import CausalGraph
+
+__all__ = ["CausalDiscoveryHook"]
+
+log = logging.getLogger(__name__)
+
+
+class CausalDiscoveryHook(TrainerHookBase):
+    """Every ``every_episodes`` finished episodes, re-estimates the shared graph from the buffer.
+
+    The estimate uses the ``window`` most recent transitions of ``replay_buffer`` (in write order,
+    whatever the storage's circular layout), so edges can be removed as well as added, and replaces
+    the adjacency of ``graph`` *in place*: the world model and the causal-mask transform that hold
+    the same graph see the new one at their next call. When ``true_graph`` is given, SHD, precision,
+    recall, F1 and accuracy are computed at every discovery and logged.
+
+    Register it with :meth:`register` (after the replay-buffer ``extend`` hook, so the newest batch
+    is included), or call it yourself with each collected batch.
+
+    Args:
+        replay_buffer (ReplayBuffer): buffer of transitions with ``"observation"``, ``"action"``,
+            ``("next", "observation")``.
+        graph (CausalGraph): the shared graph to update.
+
+    Keyword Args:
+        every_episodes (int): discovery period in finished episodes. Default 10 (the paper's).
+        window (int): number of most recent transitions used. Default 4000.
+        eta (float): p-value threshold. Default 0.01.
+        test (str): independence test, see :func:`~torchrl_grader.discover`.
+        min_samples (int): discovery is skipped (with a log message) while the buffer holds fewer
+            transitions.
+        true_graph (CausalGraph, optional): ground truth, for metrics.
+        done_key (NestedKey): key counting finished episodes. Default ``("next", "done")``.
+        on_discovery (callable, optional): called as ``on_discovery(graph, metrics)`` after each
+            discovery (e.g. to save a picture).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import LazyTensorStorage, ReplayBuffer
+        >>> from torchrl_grader import CausalDiscoveryHook, CausalGraph, Node, NodeLayout
+        >>> layout = NodeLayout([Node("x", 2)], [Node("a", 2)])
+        >>> graph = CausalGraph.full(layout)
+        >>> rb = ReplayBuffer(storage=LazyTensorStorage(100))
+        >>> hook = CausalDiscoveryHook(rb, graph, every_episodes=1, window=100)
+        >>> a = torch.randint(2, (50,))
+        >>> onehot = lambda v: torch.nn.functional.one_hot(v, 2).float()
+        >>> batch = TensorDict({"observation": onehot(torch.zeros(50, dtype=torch.long)), "action": onehot(a),
+        ...                     ("next", "observation"): onehot(a), ("next", "done"): torch.ones(50, 1, dtype=torch.bool)}, [50])
+        >>> _ = rb.extend(batch)
+        >>> _ = hook(batch)
+        >>> graph.edges()
+        [('a', 'x')]
+    """
+
+    def __init__(
+        self,
+        replay_buffer,
+        graph: CausalGraph,
+        *,
+        every_episodes: int = 10,
+        window: int = 4000,
+        eta: float = 0.01,
+        test: str = DEFAULT_TEST,
+        min_samples: int = 20,
+        true_graph: CausalGraph | None = None,
+        done_key: NestedKey = ("next", "done"),
+        on_discovery: Callable[[CausalGraph, dict], None] | None = None,
+    ):
+        if every_episodes < 1:
+            raise ValueError(f"every_episodes must be >= 1, got {every_episodes}.")
+        if window < 1:
+            raise ValueError(f"window must be >= 1, got {window}.")
+        if not 0.0 < eta < 1.0:
+            raise ValueError(f"eta must lie in (0, 1), got {eta!r}.")
+        self.replay_buffer = replay_buffer
+        self.graph = graph
+        self.every_episodes = every_episodes
+        self.window = window
+        self.eta = eta
+        self.test = test
+        self.min_samples = min_samples
+        self.true_graph = true_graph
+        self.done_key = done_key
+        self.on_discovery = on_discovery
+        self.episodes = 0
+        self.num_discoveries = 0
+        self.last_metrics: dict[str, float] = {}
+        self._pending_log: dict[str, float] = {}
+
+    def recent(self) -> TensorDictBase:
+        """The ``window`` most recent transitions of the buffer, oldest first."""
+        rb = self.replay_buffer
+        size = len(rb)
+        w = min(self.window, size)
+        capacity = rb._storage.max_size
+        start = rb.write_count - w
+        idx = (torch.arange(start, start + w) % capacity) if size == capacity else torch.arange(size - w, size)
+        return rb[idx]
+
+    def run_discovery(self) -> dict[str, float]:
+        """Runs discovery now, updates the graph in place and returns the metrics."""
+        data = self.recent()
+        estimate = discover(data, self.graph.layout, eta=self.eta, test=self.test, min_samples=self.min_samples)
+        self.graph.update_(estimate)
+        self.num_discoveries += 1
+        metrics: dict[str, float] = {"graph_edges": float(self.graph.num_edges), "discovery_samples": float(data.numel())}
+        if self.true_graph is not None:
+            metrics.update({k: float(v) for k, v in self.graph.metrics(self.true_graph).items()
+                            if k in ("shd", "precision", "recall", "f1", "accuracy")})
+        self.last_metrics = metrics
+        self._pending_log = dict(metrics)
+        log.info("discovery %d on %d transitions: %s", self.num_discoveries, data.numel(), metrics)
+        if self.on_discovery is not None:
+            self.on_discovery(self.graph, metrics)
+        return metrics
+
+    def __call__(self, batch: TensorDictBase) -> TensorDictBase:
+        finished = int(batch.get(self.done_key).sum()) if self.done_key in batch.keys(True) else 0
+        before = self.episodes // self.every_episodes
+        self.episodes += finished
+        if self.episodes // self.every_episodes > before:
+            if len(self.replay_buffer) < self.min_samples:
+                log.info("discovery skipped: %d transitions < min_samples=%d", len(self.replay_buffer), self.min_samples)
+            else:
+                self.run_discovery()
+        return batch
+
+    def log(self, batch: TensorDictBase | None = None) -> dict[str, float] | None:
+        """Metrics of a discovery that happened since the last call (for the trainer's logger)."""
+        out, self._pending_log = self._pending_log, {}
+        return out or None
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "episodes": self.episodes,
+            "num_discoveries": self.num_discoveries,
+            "adjacency": self.graph.adjacency.clone(),
+            "last_metrics": dict(self.last_metrics),
+        }
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.episodes = int(state_dict["episodes"])
+        self.num_discoveries = int(state_dict["num_discoveries"])
+        self.graph.update_(torch.as_tensor(state_dict["adjacency"], dtype=torch.bool))
+        self.last_metrics = dict(state_dict.get("last_metrics", {}))
+
+    def register(self, trainer, name: str = "causal_discovery"):
+        trainer.register_module(name, self)
+        trainer.register_op("batch_process", self)
+        trainer.register_op("pre_steps_log", self.log)
