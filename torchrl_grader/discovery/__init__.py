@@ -98,7 +98,7 @@ def discover(
         ...     ("next", "observation"): torch.cat([onehot(x ^ a), onehot(y)], -1),
         ... }, [500])
         >>> discover(data, layout).edges()
-        [('y', 'y'), ('a', 'x')]
+        [('x', 'x'), ('y', 'y'), ('a', 'x')]
     """
     if not (isinstance(eta, (int, float)) and 0.0 < float(eta) < 1.0):
         raise ValueError(f"eta must lie in (0, 1), got {eta!r}.")

@@ -11,12 +11,18 @@ Two tests are offered:
   ``K_s x K_t`` table, with the same conventions as ``scipy.stats.chi2_contingency`` applied to the
   table of observed values (rows/columns that never occur are dropped; Yates' correction when the
   table has one degree of freedom), so decisions are identical to a per-pair scipy loop.
-* ``"conditional"``: ``source_t`` vs ``target_{t+1}`` given ``target_t`` (the target's own current
-  value), a stratified test: statistics and degrees of freedom are summed over the strata. A node's
-  own current value is its dominant cause (most transitions leave it unchanged), so conditioning on
-  it removes most of the variance a marginal test has to fight through, and it removes spurious
-  dependence that flows through correlated current states. The edge ``target_t -> target_{t+1}``
-  itself cannot be conditioned on itself and uses the marginal test.
+* ``"conditional"``: a stratified test (statistics and degrees of freedom summed over the
+  non-empty strata) that conditions on the target's other dominant causes:
+
+  - state ``u_t -> v_{t+1}`` (``u != v``): given ``(v_t, a_t)``;
+  - ``v_t -> v_{t+1}``: given ``a_t``;
+  - action ``a_t -> v_{t+1}``: given ``v_t``.
+
+  Why: a node's own current value and the action explain most of its next value, and under a
+  learned policy the action depends on the whole state, so ``u_t`` and ``v_{t+1}`` are marginally
+  dependent through ``u_t -> a_t -> v_{t+1}`` even when ``u`` is no parent of ``v``. Conditioning on
+  ``(v_t, a_t)`` blocks that path, and it concentrates the test on the strata where ``v`` actually
+  changes, which is where a true ``u -> v`` edge shows.
 """
 from __future__ import annotations
 
@@ -79,6 +85,35 @@ def _pvalue(stat: torch.Tensor, dof: torch.Tensor) -> torch.Tensor:
     return torch.where(dof > 0, p, torch.ones_like(p))
 
 
+def _codes(x: torch.Tensor, nodes) -> torch.Tensor:
+    """Category index ``[n, len(nodes)]`` of every one-hot block."""
+    sizes = [node.size for node in nodes]
+    if len(set(sizes)) == 1:
+        return x.reshape(x.shape[0], len(nodes), sizes[0]).argmax(-1)
+    return torch.stack([b.argmax(-1) for b in torch.split(x, sizes, dim=-1)], -1)
+
+
+def _stratified(x, y, z, kx: int, ky: int, statistic: str, correction: bool):
+    """Stratified test for ``P`` pairs at once: ``x, y, z`` are ``[n, P]`` codes and stratum ids.
+
+    Returns the statistic and degrees of freedom summed over each pair's non-empty strata.
+    """
+    n, p = x.shape
+    zmax = int(z.max()) + 1 if z.numel() else 1
+    pair = torch.arange(p).expand(n, p)
+    key = pair * zmax + z
+    if p * zmax * kx * ky <= 2**24:
+        groups, group_pair = key, torch.arange(p).repeat_interleave(zmax)
+        g = p * zmax
+    else:  # only the occupied strata
+        uniq, groups = torch.unique(key, return_inverse=True)
+        group_pair, g = uniq // zmax, uniq.numel()
+    counts = torch.bincount(((groups * kx + x) * ky + y).flatten(), minlength=g * kx * ky)
+    stat, dof = _chi2_tables(counts.view(g, kx, ky).to(torch.float64), statistic, correction)
+    return (torch.zeros(p, dtype=stat.dtype).index_add_(0, group_pair, stat),
+            torch.zeros(p, dtype=dof.dtype).index_add_(0, group_pair, dof))
+
+
 def categorical_pvalues(
     observation: torch.Tensor,
     action: torch.Tensor,
@@ -103,6 +138,8 @@ def categorical_pvalues(
     Returns:
         float64 tensor ``[M + N, M]`` of p-values (1.0 where a test has no degrees of freedom).
     """
+    if test == "conditional":
+        return _conditional_pvalues(observation, action, next_observation, layout, statistic, correction)
     m = layout.num_state
     n = observation.shape[0]
     # float32 sums of 0/1 products are exact up to 2**24 samples.
@@ -115,18 +152,38 @@ def categorical_pvalues(
     ], dim=1)  # [n, S, ks]
     tgt = _blocks(next_observation.to(dtype), layout.state, kt)  # [n, M, kt]
     s = src.shape[1]
-    src_flat = src.reshape(n, s * ks)
-    marginal = (src_flat.T @ tgt.reshape(n, m * kt)).reshape(s, ks, m, kt).permute(0, 2, 1, 3)
-    stat, dof = _chi2_tables(marginal.to(torch.float64), statistic, correction)
-    if test == "conditional":
-        # Strata = target's current value: counts[s, x, m, z, y] = sum_n src[n,s,x] cur[n,m,z] tgt[n,m,y].
-        cur = _blocks(observation.to(dtype), layout.state, kt)
-        joint = (cur[:, :, :, None] * tgt[:, :, None, :]).reshape(n, m * kt * kt)
-        strat = (src_flat.T @ joint).reshape(s, ks, m, kt, kt).permute(0, 2, 3, 1, 4)  # [s, m, z, x, y]
-        c_stat, c_dof = _chi2_tables(strat.to(torch.float64), statistic, correction)
-        c_stat, c_dof = c_stat.sum(-1), c_dof.sum(-1)
-        own = torch.zeros(s, m, dtype=torch.bool)
-        own[torch.arange(m), torch.arange(m)] = True
-        stat = torch.where(own, stat, c_stat)
-        dof = torch.where(own, dof, c_dof)
+    counts = (src.reshape(n, s * ks).T @ tgt.reshape(n, m * kt)).reshape(s, ks, m, kt).permute(0, 2, 1, 3)
+    stat, dof = _chi2_tables(counts.to(torch.float64), statistic, correction)
     return _pvalue(stat, dof)
+
+
+def _conditional_pvalues(observation, action, next_observation, layout, statistic, correction):
+    m, na = layout.num_state, layout.num_action
+    cur = _codes(observation, layout.state)  # [n, M]
+    nxt = _codes(next_observation, layout.state)  # [n, M]
+    n = cur.shape[0]
+    kt = max(node.size for node in layout.state)
+    out_stat = torch.zeros(m + na, m, dtype=torch.float64)
+    out_dof = torch.zeros(m + na, m, dtype=torch.long)
+    if na:
+        act = _codes(action, layout.action)  # [n, N]
+        joint = torch.zeros(n, dtype=torch.long)
+        for k, node in enumerate(layout.action):
+            joint = joint * node.size + act[:, k]
+    else:
+        joint = torch.zeros(n, dtype=torch.long)
+    # state u -> target v (u != v): given (v_t, a_t).
+    if m > 1:
+        u_idx, v_idx = torch.nonzero(~torch.eye(m, dtype=torch.bool), as_tuple=True)
+        z = cur[:, v_idx] * (int(joint.max()) + 1) + joint[:, None]
+        stat, dof = _stratified(cur[:, u_idx], nxt[:, v_idx], z, kt, kt, statistic, correction)
+        out_stat[u_idx, v_idx], out_dof[u_idx, v_idx] = stat, dof
+    # v_t -> v_{t+1}: given a_t.
+    stat, dof = _stratified(cur, nxt, joint[:, None].expand(n, m), kt, kt, statistic, correction)
+    ar = torch.arange(m)
+    out_stat[ar, ar], out_dof[ar, ar] = stat, dof
+    # action a_k -> target v: given v_t.
+    for k, node in enumerate(layout.action):
+        stat, dof = _stratified(act[:, k:k + 1].expand(n, m), nxt, cur, node.size, kt, statistic, correction)
+        out_stat[m + k], out_dof[m + k] = stat, dof
+    return _pvalue(out_stat, out_dof)

@@ -79,9 +79,9 @@ class CausalModelEnv(ModelBasedEnvBase):
         >>> env = CausalModelEnv(CausalWorldModel(layout, CausalGraph.full(layout), hidden_size=8))
         >>> start = TensorDict({"observation": torch.tensor([1., 0., 1., 0.]).expand(5, 4),
         ...                     "desired_goal": torch.tensor([0., 1., 0., 1.]).expand(5, 4)}, [5])
-        >>> td = env.rollout(3, auto_reset=False, tensordict=env.reset(start), break_when_any_done=False)
-        >>> td["next", "reward"].shape
-        torch.Size([5, 3, 1])
+        >>> td = env.rollout(3, auto_reset=False, tensordict=env.reset(start))
+        >>> td["next", "reward"].shape[0], td["next", "reward"].shape[-1]
+        (5, 1)
     """
 
     def __init__(
@@ -145,6 +145,12 @@ class CausalModelEnv(ModelBasedEnvBase):
         return reward, done
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        if tensordict is not None and "_reset" in tensordict.keys() and "observation" not in tensordict.keys():
+            raise RuntimeError(
+                "CausalModelEnv cannot auto-reset a finished imagined episode: it has no start-state "
+                "distribution of its own. Roll out with break_when_any_done=True, or step it without resets "
+                "as planners do (rewards after done are masked by RandomShootingPlanner)."
+            )
         if tensordict is None or "observation" not in tensordict.keys() or "desired_goal" not in tensordict.keys():
             raise ValueError(
                 "CausalModelEnv starts from real observations: reset(tensordict) needs 'observation' and "

@@ -94,8 +94,13 @@ class CausalWorldModel(TensorDictModuleBase):
         sources = layout.sources
         self._src_cat = [i for i, nd in enumerate(sources) if nd.is_categorical]
         self._src_cont = [i for i, nd in enumerate(sources) if not nd.is_categorical]
-        self._k = max([sources[i].size for i in self._src_cat], default=1)
         self._dc = max([sources[i].size for i in self._src_cont], default=1)
+        # Every value of every categorical source gets one row of a global value table.
+        offsets, v = torch.zeros(s, dtype=torch.long), 0
+        for i in self._src_cat:
+            offsets[i] = v
+            v += sources[i].size
+        self._num_values = v
 
         bound = 1.0 / math.sqrt(h)
 
@@ -103,8 +108,8 @@ class CausalWorldModel(TensorDictModuleBase):
             return nn.Parameter(torch.empty(*shape).uniform_(-bound, bound))
 
         # Encoders: a categorical source's encoder is an embedding table (a Linear layer on a one-hot
-        # input); a continuous source's is Linear(d, H). Both followed by tanh.
-        self.cat_embedding = nn.Parameter(torch.randn(len(self._src_cat), self._k, h) * 0.5)
+        # input, one row per value); a continuous source's is Linear(d, H). Both followed by tanh.
+        self.cat_embedding = nn.Parameter(torch.randn(max(v, 1), h) * 0.5)
         self.cont_weight = uniform(len(self._src_cont), h, self._dc)
         self.cont_bias = uniform(len(self._src_cont), h)
         # One GRU per target (PyTorch's gate order: reset, update, new).
@@ -119,10 +124,10 @@ class CausalWorldModel(TensorDictModuleBase):
         self.dec_bias = uniform(m, self._o)
 
         # Static index bookkeeping.
+        self.register_buffer("_value_offset", offsets, persistent=False)
         pos = torch.zeros(s, dtype=torch.long)
-        pos[self._src_cat] = torch.arange(len(self._src_cat))
         pos[self._src_cont] = torch.arange(len(self._src_cont))
-        self.register_buffer("_src_pos", pos, persistent=False)
+        self.register_buffer("_cont_pos", pos, persistent=False)
         is_cat = torch.zeros(s, dtype=torch.bool)
         is_cat[self._src_cat] = True
         self.register_buffer("_src_is_cat", is_cat, persistent=False)
@@ -131,126 +136,121 @@ class CausalWorldModel(TensorDictModuleBase):
             out_valid[j, :o] = True
         self.register_buffer("_out_valid", out_valid, persistent=False)
         self._structure_cache: tuple | None = None
+        # Runs of consecutive nodes of the same kind and size: one reshape + argmax per run.
+        self._obs_runs = _runs(layout.state)
+        self._act_runs = _runs(layout.action)
 
     # ------------------------------------------------------------------------------------------
     def _structure(self):
-        """Parent-step indices from the current graph, cached per graph version."""
-        key = (id(self.graph), self.graph.version, self._src_pos.device)
+        """Recursion plan from the current graph, cached per graph version.
+
+        Targets are processed in decreasing order of parent count, so at parent step ``l`` the
+        targets still running are a prefix ``[:active[l]]`` of that order: each step only computes
+        the targets that have an ``l``-th parent, and the total work is the number of edges, not
+        ``M`` times the longest parent list.
+        """
+        key = (id(self.graph), self.graph.version, self.weight_ih.device)
         if self._structure_cache is not None and self._structure_cache[0] == key:
             return self._structure_cache[1]
         adj = self.graph.adjacency
         m = self._m
-        own = adj[torch.arange(m), torch.arange(m)]
+        diag = torch.arange(m)
+        own = adj[diag, diag].clone()
         others = adj.clone()
-        others[torch.arange(m), torch.arange(m)] = False
+        others[diag, diag] = False
         counts = others.sum(0)
+        order = torch.sort(counts, descending=True, stable=True).indices
         steps = int(counts.max()) if m else 0
-        src_idx = torch.zeros(m, max(steps, 1), dtype=torch.long)
-        for j in range(m):
-            parents = torch.nonzero(others[:, j]).flatten()
-            src_idx[j, : len(parents)] = parents
-        step_mask = torch.arange(max(steps, 1))[None, :] < counts[:, None]
-        device = self._src_pos.device
-        out = (steps, src_idx.to(device), step_mask.to(device), own.to(device))
+        parents = [torch.nonzero(others[:, j]).flatten() for j in order.tolist()]
+        plan = []
+        for step in range(steps):
+            active = int((counts[order] > step).sum())
+            src = torch.stack([parents[r][step] for r in range(active)])
+            plan.append((active, src))
+        device = self.weight_ih.device
+        out = (
+            order.to(device),
+            torch.argsort(order).to(device),
+            own[order].to(device),
+            [(a, src.to(device), bool(self._src_is_cat[src].all()), bool((~self._src_is_cat[src]).all())) for a, src in plan],
+        )
         self._structure_cache = (key, out)
         return out
 
     def _source_values(self, observation: torch.Tensor, action: torch.Tensor):
-        """Categorical codes ``[B, S_cat]`` and continuous values ``[B, S_cont, d]`` of every source."""
-        flat = torch.cat([observation, action], dim=-1)
-        codes, conts, start = [], [], 0
-        for nd in self.layout.sources:
-            block = flat[..., start:start + nd.size]
-            start += nd.size
-            if nd.is_categorical:
-                codes.append(block.argmax(-1))
-            else:
-                conts.append(nn.functional.pad(block, (0, self._dc - nd.size)))
-        codes = torch.stack(codes, -1) if codes else None
-        conts = torch.stack(conts, -2) if conts else None
-        return codes, conts
-
-    def _embed_cont(self, conts: torch.Tensor) -> torch.Tensor:
-        # [B, Sc, d] -> [B, Sc, H]
-        return torch.tanh(torch.einsum("bsd,shd->bsh", conts, self.cont_weight) + self.cont_bias)
+        """Global value-table rows ``[B, S]`` of categorical sources (0 for continuous ones) and the
+        continuous values ``[B, S_cont, d]``."""
+        b = observation.shape[0]
+        rows, conts = [], []
+        for flat, runs in ((observation, self._obs_runs), (action, self._act_runs)):
+            for start, count, size, categorical in runs:
+                block = flat[:, start:start + count * size].reshape(b, count, size)
+                if categorical:
+                    rows.append(block.argmax(-1))
+                else:
+                    rows.append(torch.zeros(b, count, dtype=torch.long, device=flat.device))
+                    conts.append(nn.functional.pad(block, (0, self._dc - size)))
+        rows = torch.cat(rows, -1) + self._value_offset
+        conts = torch.cat(conts, -2) if conts else None
+        return rows, conts
 
     def forward_params(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Prediction parameters ``[*batch, M, O]`` (logits or mean/log-std, padded to ``O``)."""
         batch_shape = observation.shape[:-1]
         observation = observation.reshape(-1, observation.shape[-1])
         action = action.reshape(-1, action.shape[-1]).to(observation.dtype)
-        b, m, h = observation.shape[0], self._m, self.hidden_size
-        steps, src_idx, step_mask, own = self._structure()
-        codes, conts = self._source_values(observation, action)
-        emb_table = torch.tanh(self.cat_embedding)  # [Sc, K, H]
-        cont_emb = self._embed_cont(conts) if conts is not None else None
-
-        # Initial hidden state h0 [M, B, H] and its recurrent term W_hh h0 + b_hh [M, B, 3H].
-        tgt = torch.arange(m, device=observation.device)
-        tgt_is_cat = self._src_is_cat[:m]
-        h0 = observation.new_zeros(m, b, h)
-        gh0 = self.bias_hh[:, None, :].expand(m, b, 3 * h)
-        if tgt_is_cat.any():
-            cat_t = tgt[tgt_is_cat]
-            table = emb_table[self._src_pos[cat_t]]  # [Mc, K, H]
-            gh_table = torch.baddbmm(self.bias_hh[cat_t][:, None, :], table, self.weight_hh[cat_t].transpose(1, 2))
-            idx = codes[:, self._src_pos[cat_t]].T  # [Mc, B]
-            h0_c = torch.gather(table, 1, idx[..., None].expand(-1, -1, h))
-            gh0_c = torch.gather(gh_table, 1, idx[..., None].expand(-1, -1, 3 * h))
-            h0 = h0.index_copy(0, cat_t, h0_c)
-            gh0 = gh0.index_copy(0, cat_t, gh0_c)
-        if (~tgt_is_cat).any():
-            cont_t = tgt[~tgt_is_cat]
-            h0_n = cont_emb[:, self._src_pos[cont_t]].transpose(0, 1)  # [Mn, B, H]
-            gh0_n = torch.baddbmm(self.bias_hh[cont_t][:, None, :], h0_n, self.weight_hh[cont_t].transpose(1, 2))
-            h0 = h0.index_copy(0, cont_t, h0_n)
-            gh0 = gh0.index_copy(0, cont_t, gh0_n)
-        own_f = own[:, None, None].to(h0.dtype)
-        h = h0 * own_f
-        gh0 = torch.where(own[:, None, None], gh0, self.bias_hh[:, None, :].expand(m, b, 3 * h.shape[-1]))
-
-        if steps > 0:
-            gi = self._input_terms(steps, src_idx, codes, emb_table, cont_emb, b)  # [M, L, B, 3H]
-            w_hh_t = self.weight_hh.transpose(1, 2)
-            for step in range(steps):
-                gh = gh0 if step == 0 else torch.baddbmm(self.bias_hh[:, None, :], h, w_hh_t)
-                h_new = _gru_cell(gi[:, step], gh, h)
-                h = torch.where(step_mask[:, step, None, None], h_new, h)
-        out = torch.baddbmm(self.dec_bias[:, None, :], h, self.dec_weight.transpose(1, 2))  # [M, B, O]
+        b, m, h, nv = observation.shape[0], self._m, self.hidden_size, self._num_values
+        order, inverse, own, plan = self._structure()
+        rows, conts = self._source_values(observation, action)  # rows [B, S]
+        emb = torch.tanh(self.cat_embedding)  # [V, H]
+        cont_emb = (
+            torch.tanh(torch.einsum("bsd,shd->bsh", conts, self.cont_weight) + self.cont_bias)
+            if conts is not None else None
+        )
+        w_ih, b_ih = self.weight_ih[order], self.bias_ih[order]
+        w_hh, b_hh = self.weight_hh[order], self.bias_hh[order]
+        # Input-gate and first recurrent terms of every (target, categorical value): [M, V, 3H].
+        gi_table = torch.baddbmm(b_ih[:, None, :], emb.expand(m, -1, -1), w_ih.transpose(1, 2)).reshape(m * max(nv, 1), 3 * h)
+        tgt_rows = rows[:, order].T  # [M, B] own value row of each target (sorted order)
+        tgt_cat = self._src_is_cat[order]
+        h0 = emb[tgt_rows] if nv else observation.new_zeros(m, b, h)  # [M, B, H]
+        if cont_emb is not None and (~tgt_cat).any():
+            h0 = torch.where(tgt_cat[:, None, None], h0, cont_emb[:, self._cont_pos[order]].transpose(0, 1))
+        h0 = h0 * own[:, None, None].to(h0.dtype)
+        finished = []
+        hcur = h0
+        for step, (active, src, all_cat, all_cont) in enumerate(plan):
+            if active < hcur.shape[0]:
+                finished.append(hcur[active:])
+                hcur = hcur[:active]
+            gh = torch.baddbmm(b_hh[:active, None, :], hcur, w_hh[:active].transpose(1, 2))
+            gi = None
+            if not all_cont:
+                idx = rows[:, src].T + torch.arange(active, device=rows.device)[:, None] * nv  # [k, B]
+                gi = gi_table[idx]
+            if not all_cat:
+                x = cont_emb[:, self._cont_pos[src]].transpose(0, 1)  # [k, B, H]
+                gi_c = torch.baddbmm(b_ih[:active, None, :], x, w_ih[:active].transpose(1, 2))
+                gi = gi_c if gi is None else torch.where(self._src_is_cat[src][:, None, None], gi, gi_c)
+            hcur = _gru_cell(gi, gh, hcur)
+        finished.append(hcur)
+        h = torch.cat(finished[::-1], 0) if len(finished) > 1 else hcur  # sorted order
+        out = torch.baddbmm(self.dec_bias[order][:, None, :], h, self.dec_weight[order].transpose(1, 2))  # [M, B, O]
+        out = out[inverse]
         return out.transpose(0, 1).reshape(*batch_shape, m, self._o)
-
-    def _input_terms(self, steps, src_idx, codes, emb_table, cont_emb, b):
-        """Input-gate terms ``W_ih^j E_p(x_p) + b_ih^j`` for every target and parent step."""
-        m, h = self._m, self.hidden_size
-        src = src_idx[:, :steps]  # [M, L]
-        w_ih = self.weight_ih
-        gi = None
-        if codes is not None:
-            # Table [M, L, K, 3H] of every value of every parent step, then one gather per sample.
-            emb = emb_table[self._src_pos[src]]  # [M, L, K, H]
-            table = torch.einsum("mlkh,mgh->mlkg", emb, w_ih) + self.bias_ih[:, None, None, :]
-            vals = codes[:, self._src_pos[src].clamp_max(codes.shape[1] - 1)]  # [B, M, L]
-            vals = torch.where(self._src_is_cat[src], vals, torch.zeros_like(vals))
-            flat_idx = (torch.arange(m * steps, device=vals.device).view(m, steps) * self._k + vals)  # [B, M, L]
-            gi = table.reshape(m * steps * self._k, 3 * h)[flat_idx.permute(1, 2, 0).reshape(-1)]
-            gi = gi.view(m, steps, b, 3 * h)
-        if cont_emb is not None and (~self._src_is_cat[src]).any():
-            pick = cont_emb[:, self._src_pos[src].clamp_max(cont_emb.shape[1] - 1)]  # [B, M, L, H]
-            gi_cont = torch.einsum("bmlh,mgh->mlbg", pick, w_ih) + self.bias_ih[:, None, None, :]
-            gi = gi_cont if gi is None else torch.where(~self._src_is_cat[src][..., None, None], gi_cont, gi)
-        return gi
 
     # ------------------------------------------------------------------------------------------
     def params_to_observation(self, params: torch.Tensor) -> torch.Tensor:
         """Flat next observation from prediction parameters: one-hot argmax / Gaussian mean."""
-        blocks = []
-        for j, nd in enumerate(self.layout.state):
-            p = params[..., j, :]
-            if nd.is_categorical:
-                blocks.append(nn.functional.one_hot(p[..., : nd.size].argmax(-1), nd.size).to(params.dtype))
+        blocks, j = [], 0
+        for _, count, size, categorical in self._obs_runs:
+            p = params[..., j:j + count, :size]
+            j += count
+            if categorical:
+                blocks.append(nn.functional.one_hot(p.argmax(-1), size).to(params.dtype).flatten(-2))
             else:
-                blocks.append(p[..., : nd.size])
-        return torch.cat(blocks, -1)
+                blocks.append(p.flatten(-2))
+        return torch.cat(blocks, -1) if len(blocks) > 1 else blocks[0]
 
     def predict(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Predicted flat next observation."""
@@ -266,6 +266,19 @@ class CausalWorldModel(TensorDictModuleBase):
         tensordict_out.set(self.out_keys[0], self.params_to_observation(params))
         tensordict_out.set(self.out_keys[1], params)
         return tensordict_out
+
+
+def _runs(nodes) -> list[tuple[int, int, int, bool]]:
+    """``(start, count, size, categorical)`` runs of consecutive same-kind, same-size nodes."""
+    runs, start = [], 0
+    for nd in nodes:
+        if runs and runs[-1][2] == nd.size and runs[-1][3] == nd.is_categorical:
+            s0, c, sz, cat = runs[-1]
+            runs[-1] = (s0, c + 1, sz, cat)
+        else:
+            runs.append((start, 1, nd.size, nd.is_categorical))
+        start += nd.size
+    return runs
 
 
 def _gru_cell(gi: torch.Tensor, gh: torch.Tensor, h: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,72 @@
+"""SHD of the marginal (paper) and conditional independence tests on Chemistry data.
+
+Data: ``--transitions`` transitions of 10-step episodes from (a) a uniform random policy and
+(b) a goal-directed policy (with probability 0.6 the oracle action: the first object, in index
+order, whose colour differs from the goal, set to its goal colour; otherwise uniform), which, like a
+trained GRADER agent, makes actions depend on the state. SHD against the env's true graph, mean
+over ``--seeds`` seeds.
+
+    python benchmarks/discovery_accuracy.py --objects 10 --transitions 4000 --seeds 5
+"""
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+import grader_envs
+from torchrl_grader import discover
+
+
+def collect(env, transitions: int, policy: str, rng: np.random.Generator):
+    obs_l, act_l, nxt_l = [], [], []
+    n_act = env.action_space.n
+    seed = int(rng.integers(1 << 30))
+    ep = 0
+    while len(obs_l) < transitions:
+        obs, _ = env.reset(seed=seed + ep)
+        ep += 1
+        for _ in range(env.max_steps):
+            if policy == "goal" and rng.random() < 0.6:
+                wrong = np.flatnonzero(env._state != env._goal)
+                a = int(wrong[0]) * env.num_colors + int(env._goal[wrong[0]]) if len(wrong) else int(rng.integers(n_act))
+            else:
+                a = int(rng.integers(n_act))
+            nxt, _, term, trunc, _ = env.step(a)
+            obs_l.append(obs["observation"]); act_l.append(np.eye(n_act, dtype=np.float32)[a]); nxt_l.append(nxt["observation"])
+            obs = nxt
+            if term or trunc:
+                break
+    t = lambda x: torch.from_numpy(np.stack(x[:transitions]))
+    return TensorDict({"observation": t(obs_l), "action": t(act_l), ("next", "observation"): t(nxt_l)}, [transitions])
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--objects", type=int, default=10)
+    p.add_argument("--transitions", type=int, default=4000)
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--eta", type=float, default=0.01)
+    args = p.parse_args()
+    print(f"Chemistry, {args.objects} objects, {args.transitions} transitions, eta={args.eta}, mean SHD (FP/FN) over {args.seeds} seeds")
+    print(f"{'graph':10s} {'policy':7s} {'true edges':>10s} {'marginal':>16s} {'conditional':>16s}")
+    for graph in ("chain", "collider", "jungle", "full"):
+        env = grader_envs.ChemistryEnv(num_objects=args.objects, graph=graph)
+        for policy in ("random", "goal"):
+            res = {"marginal": [], "conditional": []}
+            for seed in range(args.seeds):
+                data = collect(env, args.transitions, policy, np.random.default_rng(seed))
+                for test in res:
+                    m = discover(data, env.node_layout, eta=args.eta, test=test).metrics(env.true_graph)
+                    res[test].append((m["shd"], m["fp"], m["fn"]))
+            cells = []
+            for test in ("marginal", "conditional"):
+                a = np.array(res[test], dtype=float).mean(0)
+                cells.append(f"{a[0]:6.1f} ({a[1]:.1f}/{a[2]:.1f})")
+            print(f"{graph:10s} {policy:7s} {env.true_graph.num_edges:10d} {cells[0]:>16s} {cells[1]:>16s}")
+
+
+if __name__ == "__main__":
+    main()
