@@ -1,0 +1,108 @@
+"""Runs the paper's Chemistry protocol over graphs x settings x graph modes x seeds, then tabulates.
+
+    python recipes/chemistry_sweep.py --seeds 0 1 2 3 4 --workers 2
+    python recipes/chemistry_sweep.py --table-only          # re-read finished runs and print the table
+
+Each run is ``recipes/grader.py`` in its own process (``OMP_NUM_THREADS=1`` so that ``--workers``
+processes share the cores), written to ``<out>/<task>/<mode>/seed<k>``; a run whose ``summary.json``
+exists is not redone, so an interrupted sweep resumes where it stopped. The table (mean ± std over
+seeds of the final success rate, and SHD / precision / recall / F1 of the final graph) goes to
+``<results>/chemistry.md`` and ``.csv`` beside the paper's GRADER numbers.
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+# Paper, Appendix Tables "Success rate for Chemistry" (GRADER row) and "Discovery results" (SHD).
+PAPER = {
+    ("I", 10, "collider"): (85.5, 3.70), ("I", 10, "chain"): (77.0, 2.80),
+    ("I", 10, "jungle"): (69.6, 7.00), ("I", 10, "full"): (59.1, 2.40),
+    ("S", 5, "collider"): (95.8, None), ("S", 5, "chain"): (82.3, None),
+    ("S", 5, "jungle"): (84.4, None), ("S", 5, "full"): (83.9, None),
+}
+TASKS = [("I", 10, g) for g in ("collider", "chain", "jungle", "full")] + [("S", 5, g) for g in ("collider", "chain", "jungle", "full")]
+
+
+def run_one(task, mode, seed, out: pathlib.Path, extra: list[str]) -> pathlib.Path:
+    setting, n, graph = task
+    run_dir = out / f"{setting}-n{n}-{graph}" / mode / f"seed{seed}"
+    if (run_dir / "summary.json").exists():
+        return run_dir
+    cmd = [sys.executable, str(ROOT / "recipes" / "grader.py"), f"env.setting={setting}", f"env.num_objects={n}",
+           f"env.graph={graph}", f"graph_mode={mode}", f"seed={seed}", "progress_bar=false", "logger.wandb=false",
+           f"hydra.run.dir={run_dir}", *extra]
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    t = time.time()
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    status = "ok" if res.returncode == 0 else f"FAILED ({res.returncode})"
+    print(f"[{time.strftime('%H:%M:%S')}] {setting}-n{n}-{graph} {mode} seed{seed}: {status} in {time.time() - t:.0f}s", flush=True)
+    if res.returncode != 0:
+        (run_dir / "error.log").parent.mkdir(parents=True, exist_ok=True)
+        (run_dir / "error.log").write_text(res.stdout[-5000:] + res.stderr[-5000:])
+    return run_dir
+
+
+def table(out: pathlib.Path, modes, results: pathlib.Path) -> str:
+    rows, csv = [], ["task,mode,seeds,success_mean,success_std,shd_mean,shd_std,precision,recall,f1,paper_success,paper_shd"]
+    header = ("| task | mode | seeds | success % (mean ± std) | paper GRADER % | SHD (mean ± std) | paper SHD "
+              "| precision | recall | F1 | minutes/run |")
+    rows.append(header)
+    rows.append("|---" * (header.count("|") - 1) + "|")
+    for task in TASKS:
+        for mode in modes:
+            sums = [json.loads(p.read_text()) for p in sorted((out / f"{task[0]}-n{task[1]}-{task[2]}" / mode).glob("seed*/summary.json"))]
+            if not sums:
+                continue
+            sr = np.array([s["success_rate"] for s in sums]) * 100
+            shd = np.array([s["shd"] for s in sums], dtype=float)
+            prec, rec, f1 = (np.mean([s[k] for s in sums]) for k in ("precision", "recall", "f1"))
+            minutes = np.mean([s["wall_time_s"] for s in sums]) / 60
+            paper_sr, paper_shd = PAPER[task]
+            name = f"Chemistry-{task[0]} n={task[1]} {task[2]}"
+            rows.append(
+                f"| {name} | {mode} | {len(sums)} | {sr.mean():.1f} ± {sr.std():.1f} | {paper_sr} | "
+                f"{shd.mean():.2f} ± {shd.std():.2f} | {paper_shd if paper_shd is not None else '-'} | "
+                f"{prec:.2f} | {rec:.2f} | {f1:.2f} | {minutes:.1f} |"
+            )
+            csv.append(f"{name},{mode},{len(sums)},{sr.mean():.2f},{sr.std():.2f},{shd.mean():.2f},{shd.std():.2f},"
+                       f"{prec:.3f},{rec:.3f},{f1:.3f},{paper_sr},{paper_shd if paper_shd is not None else ''}")
+    md = "\n".join(rows)
+    results.mkdir(parents=True, exist_ok=True)
+    (results / "chemistry.md").write_text(md + "\n")
+    (results / "chemistry.csv").write_text("\n".join(csv) + "\n")
+    return md
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    p.add_argument("--modes", nargs="+", default=["discovered", "random_policy", "full", "true"])
+    p.add_argument("--tasks", nargs="+", default=None, help="subset, e.g. I-10-collider S-5-chain")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--out", type=pathlib.Path, default=ROOT / "runs" / "sweeps" / "chemistry")
+    p.add_argument("--results", type=pathlib.Path, default=ROOT / "results")
+    p.add_argument("--table-only", action="store_true")
+    p.add_argument("overrides", nargs="*", help="extra Hydra overrides for every run")
+    args = p.parse_args()
+    tasks = TASKS if args.tasks is None else [t for t in TASKS if f"{t[0]}-{t[1]}-{t[2]}" in args.tasks]
+    if not args.table_only:
+        jobs = list(itertools.product(args.modes, args.seeds, tasks))
+        with ThreadPoolExecutor(args.workers) as pool:
+            list(pool.map(lambda j: run_one(j[2], j[0], j[1], args.out, args.overrides), jobs))
+    print(table(args.out, args.modes, args.results))
+
+
+if __name__ == "__main__":
+    main()

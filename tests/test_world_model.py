@@ -1,0 +1,147 @@
+import pytest
+import torch
+from tensordict import TensorDict
+
+import grader_envs
+from reference import LoopGRUWorldModel
+from torchrl_grader import CausalGraph, CausalWorldModel, CausalWorldModelLoss, Node, NodeLayout
+
+
+def random_batch(layout, b, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    parts = []
+    for nodes in (layout.state, layout.action):
+        cols = []
+        for nd in nodes:
+            if nd.is_categorical:
+                cols.append(torch.nn.functional.one_hot(torch.randint(nd.size, (b,), generator=g), nd.size).float())
+            else:
+                cols.append(torch.randn(b, nd.size, generator=g))
+        parts.append(torch.cat(cols, -1))
+    return parts
+
+
+@pytest.fixture
+def chem():
+    return grader_envs.ChemistryEnv(num_objects=5, graph="jungle")
+
+
+@pytest.mark.parametrize("graph_kind", ["true", "full", "random", "no_self"])
+def test_same_outputs_as_per_node_gru_loop(chem, graph_kind):
+    layout = chem.node_layout
+    adj = {"true": chem.true_graph.adjacency, "full": torch.ones(6, 5, dtype=torch.bool),
+           "random": torch.rand(6, 5) < 0.4, "no_self": chem.true_graph.adjacency & ~torch.eye(6, 5, dtype=torch.bool)}[graph_kind]
+    model = CausalWorldModel(layout, CausalGraph(layout, adj.clone()), hidden_size=16)
+    obs, act = random_batch(layout, 64)
+    fast = model.forward_params(obs, act)
+    ref = LoopGRUWorldModel(model)(obs, act)
+    for j in range(5):
+        torch.testing.assert_close(fast[:, j, :5], ref[j], atol=1e-5, rtol=0)
+    # The check has teeth: a perturbed reference differs.
+    ref_model = LoopGRUWorldModel(model)
+    with torch.no_grad():
+        ref_model.decoders[0].bias.add_(1e-3)
+    assert not torch.allclose(fast[:, 0, :5], ref_model(obs, act)[0], atol=1e-5, rtol=0)
+
+
+def test_non_parent_cannot_change_prediction_parent_can(chem):
+    layout = chem.node_layout
+    graph = CausalGraph.from_edges(layout, [("obj0", "obj1"), ("action", "obj1"), ("obj1", "obj1")])
+    model = CausalWorldModel(layout, graph, hidden_size=16)
+    obs, act = random_batch(layout, 256)
+    base = model.forward_params(obs, act)[:, 1]
+    for name in ("obj2", "obj3", "obj4"):
+        j = layout.index(name)
+        other = obs.clone()
+        other[:, j * 5:(j + 1) * 5] = other[:, j * 5:(j + 1) * 5].roll(1, -1)
+        assert torch.equal(model.forward_params(other, act)[:, 1], base)
+    for sl in (slice(0, 5), slice(5, 10)):  # obj0 and obj1 itself are parents
+        other = obs.clone()
+        other[:, sl] = other[:, sl].roll(1, -1)
+        assert not torch.allclose(model.forward_params(other, act)[:, 1], base)
+    other_act = act.roll(1, -1)
+    assert not torch.allclose(model.forward_params(obs, other_act)[:, 1], base)
+
+
+def test_graph_update_in_place_changes_the_model(chem):
+    layout = chem.node_layout
+    graph = CausalGraph.full(layout)
+    model = CausalWorldModel(layout, graph, hidden_size=8)
+    obs, act = random_batch(layout, 32)
+    before = model.forward_params(obs, act)
+    graph.update_(CausalGraph.empty(layout))
+    after = model.forward_params(obs, act)
+    assert not torch.allclose(before, after)
+    # Empty graph: every prediction is the decoder's constant.
+    assert torch.allclose(after, after[:1].expand_as(after))
+
+
+def test_tensordict_interface_and_flat_output(chem):
+    layout = chem.node_layout
+    model = CausalWorldModel(layout, chem.true_graph, hidden_size=8)
+    obs, act = random_batch(layout, 10)
+    td = model(TensorDict({"observation": obs, "action": act}, [10]))
+    pred = td["predicted_observation"]
+    assert pred.shape == (10, 25)
+    assert torch.equal(pred.view(10, 5, 5).sum(-1), torch.ones(10, 5))  # one-hot per node
+    assert td["predicted_params"].shape == (10, 5, 5)
+    with pytest.raises(ValueError, match="'observation' has trailing width"):
+        model(TensorDict({"observation": obs[:, :20], "action": act}, [10]))
+
+
+def test_mixed_layout_forward_and_gaussian_loss():
+    layout = NodeLayout([Node("pos", 2, "continuous"), Node("flag", 3)], [Node("force", 2, "continuous"), Node("mode", 2)])
+    model = CausalWorldModel(layout, CausalGraph.full(layout), hidden_size=16)
+    obs, act = random_batch(layout, 128)
+    nxt = obs.clone()
+    nxt[:, :2] = obs[:, :2] + 0.5 * act[:, :2]
+    data = TensorDict({"observation": obs, "action": act, ("next", "observation"): nxt}, [128])
+    loss_fn = CausalWorldModelLoss(model)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    first = None
+    for _ in range(300):
+        out = loss_fn(data)
+        total = out["loss_gaussian"] + out["loss_categorical"]
+        first = first if first is not None else total.item()
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+    assert total.item() < first - 2.0
+    pred = model(data.clone())["predicted_observation"]
+    assert (pred[:, :2] - nxt[:, :2]).abs().mean() < 0.15
+
+
+def test_learns_chemistry_transitions(chem):
+    layout = chem.node_layout
+    rng = torch.Generator().manual_seed(1)
+    states = torch.randint(5, (2000, 5), generator=rng)
+    actions = torch.randint(25, (2000,), generator=rng)
+    nxt = torch.stack([torch.from_numpy(chem.transition(s.numpy(), int(a))) for s, a in zip(states, actions)])
+    onehot = lambda c, k: torch.nn.functional.one_hot(c, k).float().flatten(-2)
+    data = TensorDict({"observation": onehot(states, 5), "action": torch.nn.functional.one_hot(actions, 25).float(),
+                       ("next", "observation"): onehot(nxt, 5)}, [2000])
+    model = CausalWorldModel(layout, chem.true_graph.clone(), hidden_size=32)
+    loss_fn = CausalWorldModelLoss(model)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    for step in range(600):
+        batch = data[torch.randint(2000, (256,), generator=rng)]
+        loss = loss_fn(batch)["loss_categorical"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    acc = loss_fn(data)["node_accuracy"]
+    assert acc > 0.97
+
+
+def test_loss_keys_and_no_input_mutation(chem):
+    layout = chem.node_layout
+    model = CausalWorldModel(layout, chem.true_graph, hidden_size=8)
+    obs, act = random_batch(layout, 16)
+    data = TensorDict({"observation": obs, "action": act, ("next", "observation"): obs.clone()}, [16])
+    snapshot = data.clone()
+    out = CausalWorldModelLoss(model)(data)
+    assert set(out.keys()) == {"loss_categorical", "node_accuracy"}
+    assert out["loss_categorical"].requires_grad and not out["node_accuracy"].requires_grad
+    assert (data == snapshot).all()
+    with pytest.raises(TypeError, match="expects a CausalWorldModel"):
+        CausalWorldModelLoss(torch.nn.Linear(2, 2))
