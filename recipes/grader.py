@@ -61,6 +61,8 @@ GRAPH_MODES = ("discovered", "full", "true", "offline", "random_policy")
 
 def validate(cfg: DictConfig) -> None:
     """Start-up checks with messages naming the key and the allowed values."""
+    if cfg.graph_mode is True:  # YAML reads `graph_mode=true` as a boolean
+        cfg.graph_mode = "true"
     if cfg.graph_mode not in GRAPH_MODES:
         raise ValueError(f"graph_mode={cfg.graph_mode!r} is not one of {GRAPH_MODES}.")
     if cfg.planner.reward not in ("dense", "sparse"):

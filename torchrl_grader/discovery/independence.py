@@ -49,32 +49,48 @@ def _blocks(x: torch.Tensor, nodes, width: int) -> torch.Tensor:
     return out
 
 
+def _xlogx(x: torch.Tensor) -> torch.Tensor:
+    return torch.where(x > 0, x * torch.log(x.clamp_min(1e-300)), torch.zeros_like(x))
+
+
 def _chi2_tables(counts: torch.Tensor, statistic: str, correction: bool):
     """Statistic and degrees of freedom of every table in ``counts[..., r, c]``.
 
-    Matches ``scipy.stats.chi2_contingency`` on the table restricted to non-empty rows and columns.
-    Empty tables give statistic 0 and 0 degrees of freedom.
+    Matches ``scipy.stats.chi2_contingency`` on the table restricted to its non-empty rows and
+    columns. Closed forms keep the work on the ``r x c`` cells to one or two passes:
+    Pearson ``X2 = N (sum O^2 / (R_i C_j) - 1)``, G ``= 2 (sum O log O - sum R log R - sum C log C + N log N)``.
+    Yates' correction (scipy's default for a single table with one degree of freedom) is applied
+    with the cell-wise formula to those tables only. Empty tables give statistic 0 and 0 degrees of
+    freedom.
     """
-    rows = counts.sum(-1, keepdim=True)
-    cols = counts.sum(-2, keepdim=True)
-    total = rows.sum(-2, keepdim=True)
-    expected = rows * cols / total.clamp_min(1)
-    r = (rows > 0).sum((-1, -2))
-    c = (cols > 0).sum((-1, -2))
-    dof = (r - 1).clamp_min(0) * (c - 1).clamp_min(0)
-    observed = counts
-    if correction:
-        diff = expected - observed
-        yates = torch.sign(diff) * diff.abs().clamp_max(0.5)
-        observed = torch.where((dof == 1)[..., None, None], observed + yates, observed)
-    valid = expected > 0
-    safe_e = torch.where(valid, expected, torch.ones_like(expected))
+    rows = counts.sum(-1)
+    cols = counts.sum(-2)
+    total = rows.sum(-1)
+    dof = ((rows > 0).sum(-1) - 1).clamp_min(0) * ((cols > 0).sum(-1) - 1).clamp_min(0)
     if statistic == "pearson":
-        terms = (observed - expected) ** 2 / safe_e
+        inv_r = torch.where(rows > 0, 1.0 / rows.clamp_min(1e-300), torch.zeros_like(rows))
+        inv_c = torch.where(cols > 0, 1.0 / cols.clamp_min(1e-300), torch.zeros_like(cols))
+        s = ((counts * counts).mul_(inv_r[..., :, None]).sum(-2) * inv_c).sum(-1)
+        stat = (total * s - total).clamp_min(0)
     else:
-        ratio = torch.where(valid & (observed > 0), observed / safe_e, torch.ones_like(observed))
-        terms = 2.0 * observed * torch.log(ratio)
-    stat = torch.where(valid, terms, torch.zeros_like(terms)).sum((-1, -2))
+        stat = 2.0 * (_xlogx(counts).sum((-1, -2)) - _xlogx(rows).sum(-1) - _xlogx(cols).sum(-1) + _xlogx(total))
+        stat = stat.clamp_min(0)
+    if correction:
+        one = dof == 1
+        if one.any():
+            o = counts[one]
+            r, c, n = rows[one], cols[one], total[one]
+            e = r[:, :, None] * c[:, None, :] / n[:, None, None]
+            diff = e - o
+            o = o + torch.sign(diff) * diff.abs().clamp_max(0.5)
+            valid = e > 0
+            safe_e = torch.where(valid, e, torch.ones_like(e))
+            if statistic == "pearson":
+                terms = (o - e) ** 2 / safe_e
+            else:
+                terms = 2.0 * o * torch.log(torch.where(valid & (o > 0), o / safe_e, torch.ones_like(o)))
+            stat = stat.clone()
+            stat[one] = torch.where(valid, terms, torch.zeros_like(terms)).sum((-1, -2))
     return stat, dof
 
 
@@ -140,24 +156,29 @@ def categorical_pvalues(
     """
     if test == "conditional":
         return _conditional_pvalues(observation, action, next_observation, layout, statistic, correction)
-    m = layout.num_state
+    m, na = layout.num_state, layout.num_action
     n = observation.shape[0]
     # float32 sums of 0/1 products are exact up to 2**24 samples.
     dtype = torch.float32 if n < 2**24 else torch.float64
-    ks = max(node.size for node in layout.sources)
     kt = max(node.size for node in layout.state)
-    src = torch.cat([
-        _blocks(observation.to(dtype), layout.state, ks),
-        _blocks(action.to(dtype), layout.action, ks),
-    ], dim=1)  # [n, S, ks]
-    tgt = _blocks(next_observation.to(dtype), layout.state, kt)  # [n, M, kt]
-    s = src.shape[1]
-    counts = (src.reshape(n, s * ks).T @ tgt.reshape(n, m * kt)).reshape(s, ks, m, kt).permute(0, 2, 1, 3)
-    stat, dof = _chi2_tables(counts.to(torch.float64), statistic, correction)
-    return _pvalue(stat, dof)
+    tgt = _blocks(next_observation.to(dtype), layout.state, kt).reshape(n, m * kt)
+    stats, dofs = [], []
+    # State and action sources separately: a wide action node must not pad every state block.
+    for x, nodes in ((observation, layout.state), (action, layout.action)):
+        if not nodes:
+            continue
+        ks = max(node.size for node in nodes)
+        src = _blocks(x.to(dtype), nodes, ks).reshape(n, len(nodes) * ks)
+        counts = (src.T @ tgt).reshape(len(nodes), ks, m, kt).permute(0, 2, 1, 3)
+        stat, dof = _chi2_tables(counts.to(torch.float64), statistic, correction)
+        stats.append(stat)
+        dofs.append(dof)
+    return _pvalue(torch.cat(stats), torch.cat(dofs))
 
 
 def _conditional_pvalues(observation, action, next_observation, layout, statistic, correction):
+    # Yates' correction is a single-table device (scipy's); stratified sums are left uncorrected.
+    del correction
     m, na = layout.num_state, layout.num_action
     cur = _codes(observation, layout.state)  # [n, M]
     nxt = _codes(next_observation, layout.state)  # [n, M]
@@ -176,14 +197,14 @@ def _conditional_pvalues(observation, action, next_observation, layout, statisti
     if m > 1:
         u_idx, v_idx = torch.nonzero(~torch.eye(m, dtype=torch.bool), as_tuple=True)
         z = cur[:, v_idx] * (int(joint.max()) + 1) + joint[:, None]
-        stat, dof = _stratified(cur[:, u_idx], nxt[:, v_idx], z, kt, kt, statistic, correction)
+        stat, dof = _stratified(cur[:, u_idx], nxt[:, v_idx], z, kt, kt, statistic, False)
         out_stat[u_idx, v_idx], out_dof[u_idx, v_idx] = stat, dof
     # v_t -> v_{t+1}: given a_t.
-    stat, dof = _stratified(cur, nxt, joint[:, None].expand(n, m), kt, kt, statistic, correction)
+    stat, dof = _stratified(cur, nxt, joint[:, None].expand(n, m), kt, kt, statistic, False)
     ar = torch.arange(m)
     out_stat[ar, ar], out_dof[ar, ar] = stat, dof
     # action a_k -> target v: given v_t.
     for k, node in enumerate(layout.action):
-        stat, dof = _stratified(act[:, k:k + 1].expand(n, m), nxt, cur, node.size, kt, statistic, correction)
+        stat, dof = _stratified(act[:, k:k + 1].expand(n, m), nxt, cur, node.size, kt, statistic, False)
         out_stat[m + k], out_dof[m + k] = stat, dof
     return _pvalue(out_stat, out_dof)

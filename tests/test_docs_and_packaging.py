@@ -1,0 +1,62 @@
+import doctest
+import importlib
+import os
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+MODULES = [
+    "torchrl_grader.graph",
+    "torchrl_grader.discovery",
+    "torchrl_grader.modules.world_model",
+    "torchrl_grader.modules.planners",
+    "torchrl_grader.objectives.world_model_loss",
+    "torchrl_grader.envs.model_based",
+    "torchrl_grader.envs.transforms",
+    "torchrl_grader.trainers.hooks",
+    "grader_envs.chemistry",
+]
+
+
+@pytest.mark.parametrize("name", MODULES)
+def test_docstring_examples_run(name):
+    result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0, f"{name} has no runnable example"
+    assert result.failed == 0
+
+
+def test_public_api_names():
+    import torchrl_grader
+
+    for name in ("Node", "NodeLayout", "CausalGraph", "discover", "CausalWorldModel", "CausalWorldModelLoss",
+                 "CausalModelEnv", "CausalMaskTransform", "CausalDiscoveryHook", "RandomShootingPlanner"):
+        assert hasattr(torchrl_grader, name)
+
+
+def test_editable_install_imports_grader_envs_from_envs_folder(tmp_path):
+    out = subprocess.run([sys.executable, "-c", "import grader_envs, torchrl_grader; print(grader_envs.__file__)"],
+                         cwd=tmp_path, capture_output=True, text=True, check=True).stdout.strip()
+    assert pathlib.Path(out) == ROOT / "envs" / "__init__.py"
+
+
+def test_wheel_install_imports_grader_envs(tmp_path):
+    wheel_dir, target = tmp_path / "wheel", tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(wheel_dir), str(ROOT)],
+                   check=True, capture_output=True, cwd=tmp_path)
+    wheel = next(wheel_dir.glob("torchrl_grader-*.whl"))
+    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target), str(wheel)],
+                   check=True, capture_output=True)
+    assert (target / "grader_envs" / "chemistry.py").exists() and not (target / "envs").exists()
+    # PYTHONPATH comes before site-packages, whose editable-install finder is a fallback: the
+    # wheel's copy must be the one imported.
+    code = ("import grader_envs, gymnasium as gym; print(grader_envs.__file__); "
+            "print(gym.make('grader/Chemistry-v0').unwrapped.node_layout.num_state)")
+    env = dict(os.environ, PYTHONPATH=str(target))
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = out.stdout.split()
+    assert lines[0].startswith(str(target)) and lines[1] == "5"

@@ -1,0 +1,190 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
+from torchrl.envs import EnvBase, GymEnv
+from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
+
+import grader_envs  # noqa: F401
+from torchrl_grader import CausalGraph, CausalModelEnv, CausalWorldModel, Node, NodeLayout, RandomShootingPlanner
+from torchrl_grader.modules import EpsilonGreedyPlanner
+
+
+class CounterEnv(EnvBase):
+    """Not batch-locked toy env with a known optimal first action.
+
+    State x (float). Action: OneHot(3) adding -1, 0, +1, or Categorical / Bounded variants.
+    Reward -|x - 3|; done when x == 3. From x = 0 the optimal first action is "+1".
+    """
+
+    def __init__(self, kind="onehot"):
+        super().__init__(batch_size=torch.Size([]))
+        self._batch_locked = False
+        self.kind = kind
+        self.observation_spec = Composite(observation=Unbounded(1))
+        if kind == "onehot":
+            self.action_spec = OneHot(3)
+        elif kind == "categorical":
+            self.action_spec = Categorical(3, shape=(1,))
+        else:
+            self.action_spec = Bounded(-1.0, 1.0, shape=(1,))
+        self.reward_spec = Unbounded(1)
+
+    def _delta(self, action):
+        if self.kind == "onehot":
+            return (action.float().argmax(-1, keepdim=True) - 1).float()
+        if self.kind == "categorical":
+            return (action - 1).float()
+        return action
+
+    def _reset(self, td=None):
+        return TensorDict({"observation": torch.zeros(*(td.batch_size if td is not None else ()), 1)}, td.batch_size if td is not None else [])
+
+    def _step(self, td):
+        x = td["observation"] + self._delta(td["action"])
+        done = (x - 3).abs() < 1e-6
+        return TensorDict({"observation": x, "reward": -(x - 3).abs(), "done": done, "terminated": done.clone()}, td.batch_size)
+
+    def _set_seed(self, seed):
+        return None
+
+
+@pytest.mark.parametrize("kind", ["onehot", "categorical"])
+def test_planner_finds_optimal_first_action(kind):
+    env = CounterEnv(kind)
+    planner = RandomShootingPlanner(env, planning_horizon=3, num_candidates=200)
+    td = TensorDict({"observation": torch.zeros(4, 1)}, [4])  # a batch of start states
+    action = planner(td)["action"]
+    if kind == "onehot":
+        assert (action.float().argmax(-1) == 2).all()
+    else:
+        assert (action.squeeze(-1) == 2).all()
+
+
+def test_planner_bounded_actions_in_range_and_best():
+    env = CounterEnv("bounded")
+    planner = RandomShootingPlanner(env, planning_horizon=3, num_candidates=500)
+    acts = planner.sample_actions(torch.Size([1000]))
+    assert acts.min() >= -1 and acts.max() <= 1 and acts.std() > 0.4
+    a = planner(TensorDict({"observation": torch.zeros(1)}, []))["action"]
+    assert a.item() > 0.7  # moving towards 3 as fast as possible
+
+
+def test_planner_masks_rewards_after_done():
+    # A candidate that reaches the goal early and then "would" collect negative rewards must not be
+    # penalised for them: from x=2, "+1" reaches x=3 (done) at once.
+    env = CounterEnv("onehot")
+    planner = RandomShootingPlanner(env, planning_horizon=4, num_candidates=300)
+    a = planner(TensorDict({"observation": torch.full((1,), 2.0)}, []))["action"]
+    assert a.float().argmax().item() == 2
+
+
+def test_planner_tie_break_is_random():
+    env = CounterEnv("onehot")
+
+    class Flat(CounterEnv):
+        def _step(self, td):
+            out = super()._step(td)
+            out["reward"] = torch.zeros_like(out["reward"])
+            out["done"] = torch.zeros_like(out["done"])
+            out["terminated"] = torch.zeros_like(out["terminated"])
+            return out
+
+    planner = RandomShootingPlanner(Flat(), planning_horizon=1, num_candidates=30)
+    firsts = {planner(TensorDict({"observation": torch.zeros(1)}, []))["action"].float().argmax().item() for _ in range(30)}
+    assert firsts == {0, 1, 2}
+
+
+def test_planner_errors():
+    locked = GymEnv("grader/Chemistry-v0")
+    with pytest.raises(ValueError, match="batch_locked"):
+        RandomShootingPlanner(locked, 2, 10)
+    env = CounterEnv("onehot")
+    env.action_spec = Unbounded(1)
+    with pytest.raises(ValueError, match="action specs; the env's 'action' spec is Unbounded"):
+        RandomShootingPlanner(env, 2, 10)
+    with pytest.raises(ValueError, match="planning_horizon and num_candidates"):
+        RandomShootingPlanner(CounterEnv(), 0, 10)
+
+
+def chem_model_env(reward_type="dense"):
+    env = GymEnv("grader/Chemistry-v0", num_objects=3, num_colors=3)
+    base = env._env.unwrapped
+    wm = CausalWorldModel(base.node_layout, base.true_graph, hidden_size=8)
+    return env, CausalModelEnv(wm, action_spec=env.action_spec, reward_type=reward_type)
+
+
+def test_model_env_specs_and_not_batch_locked():
+    real, menv = chem_model_env()
+    assert not menv.batch_locked
+    start = real.reset()
+    check_env_specs(menv, tensordict=menv.reset(start.select("observation", "desired_goal")))
+    batch = start.select("observation", "desired_goal").expand(7).clone()
+    out = menv.rollout(3, auto_reset=False, tensordict=menv.reset(batch), break_when_any_done=True)
+    assert out.batch_size[0] == 7
+
+
+def test_model_env_goal_reward_and_done():
+    layout = NodeLayout([Node("a", 2), Node("b", 2)], [Node("u", 2)])
+    wm = CausalWorldModel(layout, CausalGraph.full(layout), hidden_size=4)
+    menv = CausalModelEnv(wm)
+    obs = torch.tensor([[1.0, 0.0, 1.0, 0.0]])
+    for desired, reward, done in (([1.0, 0.0, 1.0, 0.0], 0.0, True), ([0.0, 1.0, 1.0, 0.0], -0.5, False),
+                                   ([0.0, 1.0, 0.0, 1.0], -1.0, False)):
+        r, d = menv._outcome(obs, torch.tensor([desired]))
+        assert r.item() == reward and d.item() == done
+    sparse = CausalModelEnv(wm, reward_type="sparse")
+    r, d = sparse._outcome(obs, obs)
+    assert r.item() == 1.0 and d.item()
+
+
+def test_model_env_errors():
+    layout = NodeLayout([Node("a", 2)], [Node("u", 2)])
+    wm = CausalWorldModel(layout, CausalGraph.full(layout), hidden_size=4)
+    with pytest.raises(ValueError, match="Unknown reward_type"):
+        CausalModelEnv(wm, reward_type="shaped")
+    with pytest.raises(ValueError, match="goal_nodes \\['z'\\]"):
+        CausalModelEnv(wm, goal_nodes=["z"])
+    with pytest.raises(ValueError, match="starts from real observations"):
+        CausalModelEnv(wm).reset()
+
+
+def test_planner_on_model_env_with_true_model_solves_one_step_goal():
+    # Plug the exact Chemistry transition in as the "world model" check: the learned-model path is
+    # exercised in the recipe tests; here the planner must pick the one intervention that reaches a
+    # goal one step away.
+    real, menv = chem_model_env()
+    base = real._env.unwrapped
+    start = real.reset()
+    state = start["observation"].view(3, 3).argmax(-1).numpy()
+    goal = base.transition(state, 4)  # object 1 -> colour 1
+    start["desired_goal"] = torch.nn.functional.one_hot(torch.as_tensor(goal), 3).float().flatten()
+
+    class Exact(torch.nn.Module):
+        layout = base.node_layout
+
+        def predict(self, obs, act):
+            s = obs.view(-1, 3, 3).argmax(-1)
+            a = act.float().argmax(-1)
+            nxt = torch.stack([torch.as_tensor(base.transition(si.numpy(), int(ai))) for si, ai in zip(s, a)])
+            return torch.nn.functional.one_hot(nxt, 3).float().flatten(-2)
+
+    menv.world_model = Exact()
+    planner = RandomShootingPlanner(menv, planning_horizon=1, num_candidates=60)
+    action = planner(menv.reset(start.select("observation", "desired_goal")))["action"]
+    assert base.transition(state, int(action.argmax())).tolist() == goal.tolist()
+
+
+def test_epsilon_greedy_planner_explores_only_when_random():
+    env = CounterEnv("onehot")
+    planner = RandomShootingPlanner(env, planning_horizon=3, num_candidates=100)
+    policy = EpsilonGreedyPlanner(planner, eps=1.0)
+    td = TensorDict({"observation": torch.zeros(300, 1)}, [300])
+    with set_exploration_type(ExplorationType.RANDOM):
+        random_actions = policy(td.clone())["action"].float().argmax(-1)
+    assert set(random_actions.tolist()) == {0, 1, 2}
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        greedy = policy(td.clone())["action"].float().argmax(-1)
+    assert (greedy == 2).all()
+    with pytest.raises(ValueError, match="eps must lie in \\[0, 1\\]"):
+        EpsilonGreedyPlanner(planner, eps=1.5)

@@ -1,0 +1,81 @@
+import importlib.util
+import json
+import pathlib
+import subprocess
+import sys
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+TINY = ["train_episodes=8", "eval.every_episodes=4", "eval.episodes=2", "eval.final_episodes=5",
+        "planner.num_candidates=64", "discovery.every_episodes=4", "model.max_optim_steps=8", "progress_bar=false"]
+
+
+def load_recipe():
+    spec = importlib.util.spec_from_file_location("grader_recipe", ROOT / "recipes" / "grader.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def config(overrides):
+    with initialize_config_dir(str(ROOT / "recipes" / "config"), version_base="1.3"):
+        return compose("grader", overrides=overrides)
+
+
+def test_tiny_run_writes_run_folder_and_wandb_files_and_reproduces(tmp_path):
+    run_dir = tmp_path / "run"
+    res = subprocess.run([sys.executable, str(ROOT / "recipes" / "grader.py"), *TINY, f"hydra.run.dir={run_dir}"],
+                         capture_output=True, text=True, cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "success rate:" in res.stdout and "SHD" in res.stdout and str(run_dir) in res.stdout
+    summary = json.loads((run_dir / "summary.json").read_text())
+    for key in ("success_rate", "shd", "precision", "recall", "f1", "env_steps", "wall_time_s", "config"):
+        assert key in summary
+    assert 0.0 <= summary["success_rate"] <= 1.0 and summary["env_steps"] >= 8
+    for name in ("graph.json", "graph.png", "true_graph.json", "curves.csv", "curves.png"):
+        assert (run_dir / name).stat().st_size > 0
+    wandb_runs = list((run_dir / "wandb").glob("offline-run-*"))
+    assert len(wandb_runs) == 1
+    assert list(wandb_runs[0].glob("run-*.wandb"))[0].stat().st_size > 0
+    assert list((run_dir / "csv").rglob("*.csv"))
+
+    # Same seed in another process (this one): identical summary except the wall time.
+    again = load_recipe().train(config([*TINY, "logger.wandb=false", f"run_dir={tmp_path / 'again'}"]))
+    first = {k: v for k, v in summary.items() if k not in ("wall_time_s", "config")}
+    second = {k: v for k, v in json.loads(json.dumps(again)).items() if k not in ("wall_time_s", "config")}
+    assert first == second
+    assert (run_dir / "graph.json").read_text() == (tmp_path / "again" / "graph.json").read_text()
+
+
+def test_unknown_config_key_is_rejected():
+    with pytest.raises(ConfigCompositionException, match="foo"):
+        config(["foo=1"])
+    with pytest.raises(ConfigCompositionException, match="hiden_size"):
+        config(["model.hiden_size=3"])
+
+
+@pytest.mark.parametrize("override, match", [
+    ("graph_mode=bogus", "graph_mode='bogus' is not one of"),
+    ("planner.reward=shaped", "planner.reward='shaped' is not one of"),
+    ("env.graph=tree", "Unknown graph 'tree'"),
+    ("env.setting=C", "no composition setting"),
+])
+def test_bad_config_values_fail_at_start(tmp_path, override, match):
+    with pytest.raises(ValueError, match=match):
+        load_recipe().train(config([override, "logger.wandb=false", f"run_dir={tmp_path}"]))
+
+
+def test_graph_modes_full_true_offline_random(tmp_path):
+    recipe = load_recipe()
+    for mode in ("full", "true", "offline", "random_policy"):
+        out = recipe.train(config([*TINY, f"graph_mode={mode}", "discovery.offline_episodes=5", "logger.wandb=false",
+                                   f"run_dir={tmp_path / mode}"]))
+        if mode == "full":
+            assert out["graph_edges"] == 6 * 5  # a truly full graph, never the true one
+        if mode == "true":
+            assert out["shd"] == 0
+        if mode == "offline":
+            assert out["graph_edges"] < 30

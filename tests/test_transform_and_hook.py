@@ -1,0 +1,93 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
+from torchrl.envs import GymEnv, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+import grader_envs  # noqa: F401
+from torchrl_grader import CausalDiscoveryHook, CausalGraph, CausalMaskTransform, Node, NodeLayout
+
+
+def chem_env(graph):
+    return TransformedEnv(GymEnv("grader/Chemistry-v0", num_objects=4), CausalMaskTransform(graph))
+
+
+def test_transform_env_path_specs_and_in_place_updates():
+    layout = grader_envs.ChemistryEnv(num_objects=4).node_layout
+    graph = CausalGraph.empty(layout)
+    env = chem_env(graph)
+    check_env_specs(env)
+    td = env.rollout(3)
+    assert td["causal_mask"].shape == (td.shape[0], 5, 4) and not td["causal_mask"].any()
+    graph.update_(CausalGraph.full(layout))
+    td = env.rollout(3)
+    assert td["causal_mask"].all() and td["next", "causal_mask"].all()
+
+
+def test_transform_replay_buffer_path():
+    layout = NodeLayout([Node("x", 2)], [Node("a", 2)])
+    graph = CausalGraph.empty(layout)
+    rb = ReplayBuffer(storage=LazyTensorStorage(10), batch_size=4, transform=CausalMaskTransform(graph))
+    rb.extend(TensorDict({"observation": torch.zeros(10, 2)}, [10]))
+    assert not rb.sample()["causal_mask"].any()
+    graph.update_(CausalGraph.full(layout))
+    assert rb.sample()["causal_mask"].all()
+    with pytest.raises(TypeError, match="expects a CausalGraph"):
+        CausalMaskTransform(torch.ones(2, 1, dtype=torch.bool))
+
+
+def make_batch(n, dependent: bool, done_every=10, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randint(2, (n,), generator=g)
+    a = torch.randint(2, (n,), generator=g)
+    nxt = a if dependent else torch.randint(2, (n,), generator=g)
+    oh = lambda v: torch.nn.functional.one_hot(v, 2).float()
+    done = torch.zeros(n, 1, dtype=torch.bool)
+    done[done_every - 1::done_every] = True
+    return TensorDict({"observation": oh(x), "action": oh(a), ("next", "observation"): oh(nxt), ("next", "done"): done}, [n])
+
+
+def test_hook_runs_every_k_episodes_on_recent_window_and_removes_edges():
+    layout = NodeLayout([Node("x", 2)], [Node("a", 2)])
+    graph = CausalGraph.full(layout)
+    true = CausalGraph.from_edges(layout, [("a", "x")])
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(400))
+    hook = CausalDiscoveryHook(rb, graph, every_episodes=20, window=200, true_graph=true)
+    for i in range(2):  # 20 episodes of dependent data -> one discovery
+        batch = make_batch(100, True, seed=i)
+        rb.extend(batch)
+        hook(batch)
+    assert hook.num_discoveries == 1 and graph.edges() == [("a", "x")]
+    assert hook.log()["shd"] == 0.0 and hook.log() is None  # logged once
+    for i in range(4):  # newer, independent data fills the window: the edge must go
+        batch = make_batch(100, False, seed=10 + i)
+        rb.extend(batch)
+        hook(batch)
+    assert hook.num_discoveries == 3 and graph.num_edges == 0
+    assert hook.last_metrics["shd"] == 1.0
+
+
+def test_hook_recent_is_in_write_order_after_wraparound():
+    layout = NodeLayout([Node("x", 2)], [Node("a", 2)])
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(8))
+    hook = CausalDiscoveryHook(rb, CausalGraph.full(layout), window=5)
+    rb.extend(TensorDict({"t": torch.arange(11)}, [11]))
+    assert hook.recent()["t"].tolist() == [6, 7, 8, 9, 10]
+
+
+def test_hook_state_dict_round_trip():
+    layout = NodeLayout([Node("x", 2)], [Node("a", 2)])
+    graph = CausalGraph.full(layout)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(200))
+    hook = CausalDiscoveryHook(rb, graph, every_episodes=5)
+    batch = make_batch(100, True)
+    rb.extend(batch)
+    hook(batch)
+    state = hook.state_dict()
+    other_graph = CausalGraph.full(layout)
+    other = CausalDiscoveryHook(rb, other_graph, every_episodes=5)
+    other.load_state_dict(state)
+    assert other_graph == graph and other.episodes == hook.episodes == 10 and other.num_discoveries == 1
+    with pytest.raises(ValueError, match="eta must lie in"):
+        CausalDiscoveryHook(rb, graph, eta=0)
