@@ -34,14 +34,39 @@ def test_same_outputs_as_per_node_gru_loop(chem, graph_kind):
     model = CausalWorldModel(layout, CausalGraph(layout, adj.clone()), hidden_size=16)
     obs, act = random_batch(layout, 64)
     fast = model.forward_params(obs, act)
+    with torch.no_grad():  # the table-lookup path
+        looked_up = model.forward_params(obs, act)
     ref = LoopGRUWorldModel(model)(obs, act)
     for j in range(5):
         torch.testing.assert_close(fast[:, j, :5], ref[j], atol=1e-5, rtol=0)
+        torch.testing.assert_close(looked_up[:, j, :5], ref[j], atol=1e-5, rtol=0)
     # The check has teeth: a perturbed reference differs.
     ref_model = LoopGRUWorldModel(model)
     with torch.no_grad():
         ref_model.decoders[0].bias.add_(1e-3)
     assert not torch.allclose(fast[:, 0, :5], ref_model(obs, act)[0], atol=1e-5, rtol=0)
+
+
+def test_lookup_tables_follow_parameter_and_graph_updates(chem):
+    layout = chem.node_layout
+    graph = chem.true_graph.clone()
+    model = CausalWorldModel(layout, graph, hidden_size=8)
+    assert len(model._structure()["lookup"]) == 5
+    obs, act = random_batch(layout, 32)
+    opt = torch.optim.SGD(model.parameters(), lr=0.5)
+    with torch.no_grad():
+        before = model.forward_params(obs, act)
+    model.forward_params(obs, act).sum().backward()
+    opt.step()  # in-place parameter update: the cached tables must be rebuilt
+    with torch.no_grad():
+        after = model.forward_params(obs, act)
+    assert not torch.allclose(before, after)
+    torch.testing.assert_close(after, model.forward_params(obs, act).detach())
+    graph.update_(CausalGraph.full(layout))
+    with torch.no_grad():
+        full = model.forward_params(obs, act)
+    torch.testing.assert_close(full, model.forward_params(obs, act).detach())
+    assert not torch.allclose(full, after)
 
 
 def test_non_parent_cannot_change_prediction_parent_can(chem):

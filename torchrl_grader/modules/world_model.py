@@ -18,7 +18,10 @@ gate arithmetic on small tensors dominates):
 * a categorical source has ``K`` possible embeddings, so the input-gate term
   ``W_ih^j E_p(v) + b_ih^j`` of every (target, parent step, value) is a small table computed once per
   call and *gathered* per sample: no encoder and no input matmul on the batch;
-* the first recurrent term ``W_hh^j h_0 + b_hh^j`` is also a table when the target is categorical.
+* without gradients (planning), a target whose own value and parents are categorical with few joint
+  values (own 5 x action 25 = 125 in 5-object Chemistry) is a pure table lookup: the table of its
+  prediction for every input combination is built once per parameter update and reused by every
+  imagined step.
 """
 from __future__ import annotations
 
@@ -54,6 +57,9 @@ class CausalWorldModel(TensorDictModuleBase):
             argmax for categorical nodes, the mean for continuous nodes) and the raw prediction
             parameters (per node: ``K`` logits, or ``d`` means followed by ``d`` log-stds).
             Default ``["predicted_observation", "predicted_params"]``.
+        lookup_limit (int): without gradients (planning, evaluation), a target whose inputs are all
+            categorical with at most this many joint values is predicted by a table lookup, exactly
+            equal to the recursion (see :meth:`_lookup_tables`). 0 disables. Default 16384.
 
     Examples:
         >>> import torch
@@ -75,6 +81,7 @@ class CausalWorldModel(TensorDictModuleBase):
         hidden_size: int = 64,
         in_keys: Sequence[NestedKey] = ("observation", "action"),
         out_keys: Sequence[NestedKey] = ("predicted_observation", "predicted_params"),
+        lookup_limit: int = 16384,
     ):
         super().__init__()
         if graph.layout != layout:
@@ -136,20 +143,26 @@ class CausalWorldModel(TensorDictModuleBase):
             out_valid[j, :o] = True
         self.register_buffer("_out_valid", out_valid, persistent=False)
         self._structure_cache: tuple | None = None
+        self._table_cache: tuple | None = None
+        self.lookup_limit = lookup_limit
         # Runs of consecutive nodes of the same kind and size: one reshape + argmax per run.
         self._obs_runs = _runs(layout.state)
         self._act_runs = _runs(layout.action)
 
     # ------------------------------------------------------------------------------------------
     def _structure(self):
-        """Recursion plan from the current graph, cached per graph version.
+        """Plans derived from the current graph, cached per graph version.
 
-        Targets are processed in decreasing order of parent count, so at parent step ``l`` the
-        targets still running are a prefix ``[:active[l]]`` of that order: each step only computes
-        the targets that have an ``l``-th parent, and the total work is the number of edges, not
-        ``M`` times the longest parent list.
+        * ``lookup``: targets whose inputs are all categorical with at most ``lookup_limit`` joint
+          values (own value x parents' values); without gradients their whole prediction is a table
+          row, see :meth:`_lookup_tables`.
+        * ``recursive`` (all targets, used with gradients) and ``rest`` (the non-lookup ones):
+          recursion plans. Targets are processed in decreasing order of parent count, so at parent
+          step ``l`` the targets still running are a prefix ``[:active[l]]`` of that order: each step
+          computes only the targets that have an ``l``-th parent and the total work is the number of
+          edges, not ``M`` times the longest parent list.
         """
-        key = (id(self.graph), self.graph.version, self.weight_ih.device)
+        key = (id(self.graph), self.graph.version, self.weight_ih.device, self.lookup_limit)
         if self._structure_cache is not None and self._structure_cache[0] == key:
             return self._structure_cache[1]
         adj = self.graph.adjacency
@@ -158,23 +171,82 @@ class CausalWorldModel(TensorDictModuleBase):
         own = adj[diag, diag].clone()
         others = adj.clone()
         others[diag, diag] = False
-        counts = others.sum(0)
-        order = torch.sort(counts, descending=True, stable=True).indices
-        steps = int(counts.max()) if m else 0
-        parents = [torch.nonzero(others[:, j]).flatten() for j in order.tolist()]
-        plan = []
-        for step in range(steps):
-            active = int((counts[order] > step).sum())
-            src = torch.stack([parents[r][step] for r in range(active)])
-            plan.append((active, src))
+        sizes = torch.tensor([nd.size for nd in self.layout.sources])
+        lookup = []
+        for j in range(m):
+            srcs = ([j] if own[j] else []) + torch.nonzero(others[:, j]).flatten().tolist()
+            combos = int(torch.prod(sizes[srcs])) if srcs else 1
+            if bool(self._src_is_cat[srcs].all()) and combos <= self.lookup_limit:
+                lookup.append(j)
         device = self.weight_ih.device
-        out = (
-            order.to(device),
-            torch.argsort(order).to(device),
-            own[order].to(device),
-            [(a, src.to(device), bool(self._src_is_cat[src].all()), bool((~self._src_is_cat[src]).all())) for a, src in plan],
-        )
+        out = {
+            "recursive": self._plan(list(range(m)), own, others, device),
+            "rest": self._plan([j for j in range(m) if j not in lookup], own, others, device),
+            "lookup": lookup,
+            "own": own,
+            "others": others,
+        }
         self._structure_cache = (key, out)
+        return out
+
+    def _plan(self, targets: list[int], own, others, device):
+        if not targets:
+            return None
+        t = torch.tensor(targets, dtype=torch.long)
+        counts = others[:, t].sum(0)
+        perm = torch.sort(counts, descending=True, stable=True).indices
+        order = t[perm]
+        counts = counts[perm]
+        parents = [torch.nonzero(others[:, j]).flatten() for j in order.tolist()]
+        steps = []
+        for step in range(int(counts.max()) if len(counts) else 0):
+            active = int((counts > step).sum())
+            src = torch.stack([parents[r][step] for r in range(active)])
+            steps.append((active, src.to(device), bool(self._src_is_cat[src].all()), bool((~self._src_is_cat[src]).all())))
+        return order.to(device), own[order].to(device), steps
+
+    def _lookup_tables(self, structure):
+        """Prediction table of every lookup target over all its input values (no gradients).
+
+        Rebuilt when the graph or any parameter changes (parameters' in-place version counters), so
+        within a planning call and across the calls between two optimiser steps it is built once.
+        Returns the stacked rows ``[sum C_j, O]``, the row offset of each target and the mixed-radix
+        strides ``[S, n_lookup]`` that turn a sample's source codes into its row.
+        """
+        lookup = structure["lookup"]
+        key = (self.graph.version, id(self.graph), tuple(p._version for p in self.parameters()), tuple(lookup))
+        if self._table_cache is not None and self._table_cache[0] == key:
+            return self._table_cache[1]
+        own, others = structure["own"], structure["others"]
+        emb = torch.tanh(self.cat_embedding)
+        sizes = [nd.size for nd in self.layout.sources]
+        offsets = self._value_offset
+        tables, row_offsets = [], []
+        strides = torch.zeros(len(sizes), len(lookup), dtype=torch.long)
+        total = 0
+        for col, j in enumerate(lookup):
+            srcs = ([j] if own[j] else []) + torch.nonzero(others[:, j]).flatten().tolist()
+            if own[j]:
+                h = emb[offsets[j]:offsets[j] + sizes[j]]  # [K_own, H]
+                parents = srcs[1:]
+            else:
+                h = emb.new_zeros(1, self.hidden_size)
+                parents = srcs
+            for p in parents:
+                values = emb[offsets[p]:offsets[p] + sizes[p]]  # [K_p, H]
+                gi = values @ self.weight_ih[j].T + self.bias_ih[j]
+                gh = h @ self.weight_hh[j].T + self.bias_hh[j]
+                h = _gru_cell(gi[None], gh[:, None], h[:, None]).reshape(-1, self.hidden_size)
+            tables.append(h @ self.dec_weight[j].T + self.dec_bias[j])
+            stride = 1
+            for p in reversed(srcs):  # the last parent is the least significant digit
+                strides[p, col] = stride
+                stride *= sizes[p]
+            row_offsets.append(total)
+            total += tables[-1].shape[0]
+        device = self.weight_ih.device
+        out = (torch.cat(tables, 0), torch.tensor(row_offsets, device=device), strides.to(device))
+        self._table_cache = (key, out)
         return out
 
     def _source_values(self, observation: torch.Tensor, action: torch.Tensor):
@@ -199,9 +271,25 @@ class CausalWorldModel(TensorDictModuleBase):
         batch_shape = observation.shape[:-1]
         observation = observation.reshape(-1, observation.shape[-1])
         action = action.reshape(-1, action.shape[-1]).to(observation.dtype)
-        b, m, h, nv = observation.shape[0], self._m, self.hidden_size, self._num_values
-        order, inverse, own, plan = self._structure()
+        b, m = observation.shape[0], self._m
+        structure = self._structure()
         rows, conts = self._source_values(observation, action)  # rows [B, S]
+        use_lookup = not torch.is_grad_enabled() and bool(structure["lookup"])
+        plan = structure["rest"] if use_lookup else structure["recursive"]
+        out = observation.new_empty(b, m, self._o)
+        if use_lookup:
+            table, row_offsets, strides = self._lookup_tables(structure)
+            codes = rows - self._value_offset
+            idx = (codes[:, :, None] * strides[None]).sum(1) + row_offsets  # [B, n_lookup]
+            out[:, structure["lookup"]] = table[idx]
+        if plan is not None:
+            order, own, steps = plan
+            out[:, order] = self._recurse(observation, rows, conts, order, own, steps).transpose(0, 1)
+        return out.reshape(*batch_shape, m, self._o)
+
+    def _recurse(self, observation, rows, conts, order, own, steps):
+        """Batched GRU recursion of the targets ``order``; returns ``[len(order), B, O]``."""
+        b, k, h, nv = observation.shape[0], len(order), self.hidden_size, self._num_values
         emb = torch.tanh(self.cat_embedding)  # [V, H]
         cont_emb = (
             torch.tanh(torch.einsum("bsd,shd->bsh", conts, self.cont_weight) + self.cont_bias)
@@ -209,35 +297,33 @@ class CausalWorldModel(TensorDictModuleBase):
         )
         w_ih, b_ih = self.weight_ih[order], self.bias_ih[order]
         w_hh, b_hh = self.weight_hh[order], self.bias_hh[order]
-        # Input-gate and first recurrent terms of every (target, categorical value): [M, V, 3H].
-        gi_table = torch.baddbmm(b_ih[:, None, :], emb.expand(m, -1, -1), w_ih.transpose(1, 2)).reshape(m * max(nv, 1), 3 * h)
-        tgt_rows = rows[:, order].T  # [M, B] own value row of each target (sorted order)
         tgt_cat = self._src_is_cat[order]
-        h0 = emb[tgt_rows] if nv else observation.new_zeros(m, b, h)  # [M, B, H]
+        h0 = emb[rows[:, order].T] if nv else observation.new_zeros(k, b, h)  # [k, B, H]
         if cont_emb is not None and (~tgt_cat).any():
             h0 = torch.where(tgt_cat[:, None, None], h0, cont_emb[:, self._cont_pos[order]].transpose(0, 1))
-        h0 = h0 * own[:, None, None].to(h0.dtype)
+        hcur = h0 * own[:, None, None].to(h0.dtype)
+        gi_table = None
+        if steps and not all(all_cont for _, _, _, all_cont in steps):
+            # Input-gate term of every (target, categorical value): [k, V, 3H], gathered per sample.
+            gi_table = torch.baddbmm(b_ih[:, None, :], emb.expand(k, -1, -1), w_ih.transpose(1, 2)).reshape(k * max(nv, 1), 3 * h)
         finished = []
-        hcur = h0
-        for step, (active, src, all_cat, all_cont) in enumerate(plan):
+        for active, src, all_cat, all_cont in steps:
             if active < hcur.shape[0]:
                 finished.append(hcur[active:])
                 hcur = hcur[:active]
             gh = torch.baddbmm(b_hh[:active, None, :], hcur, w_hh[:active].transpose(1, 2))
             gi = None
             if not all_cont:
-                idx = rows[:, src].T + torch.arange(active, device=rows.device)[:, None] * nv  # [k, B]
+                idx = rows[:, src].T + torch.arange(active, device=rows.device)[:, None] * nv  # [active, B]
                 gi = gi_table[idx]
             if not all_cat:
-                x = cont_emb[:, self._cont_pos[src]].transpose(0, 1)  # [k, B, H]
+                x = cont_emb[:, self._cont_pos[src]].transpose(0, 1)  # [active, B, H]
                 gi_c = torch.baddbmm(b_ih[:active, None, :], x, w_ih[:active].transpose(1, 2))
                 gi = gi_c if gi is None else torch.where(self._src_is_cat[src][:, None, None], gi, gi_c)
             hcur = _gru_cell(gi, gh, hcur)
         finished.append(hcur)
-        h = torch.cat(finished[::-1], 0) if len(finished) > 1 else hcur  # sorted order
-        out = torch.baddbmm(self.dec_bias[order][:, None, :], h, self.dec_weight[order].transpose(1, 2))  # [M, B, O]
-        out = out[inverse]
-        return out.transpose(0, 1).reshape(*batch_shape, m, self._o)
+        hs = torch.cat(finished[::-1], 0) if len(finished) > 1 else hcur  # plan order
+        return torch.baddbmm(self.dec_bias[order][:, None, :], hs, self.dec_weight[order].transpose(1, 2))
 
     # ------------------------------------------------------------------------------------------
     def params_to_observation(self, params: torch.Tensor) -> torch.Tensor:
