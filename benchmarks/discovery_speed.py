@@ -9,27 +9,17 @@ times and ratios.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
-
 import numpy as np
 import torch
 
 import grader_envs
 from discovery_accuracy import collect
+from timing import median_time
 from reference import pairwise_chi2_pvalues
 from torchrl_grader import discover
 from torchrl_grader.discovery import independence_pvalues
 
 
-def median_time(fn, repeats):
-    fn()
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
 
 
 def main():

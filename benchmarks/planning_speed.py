@@ -8,26 +8,15 @@ done with the per-node ``nn.GRU`` loop model (reference) in a plain loop, for th
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
-
 import torch
 from torchrl.envs import GymEnv
 
 import grader_envs  # noqa: F401
+from timing import median_time
 from reference import LoopGRUWorldModel
 from torchrl_grader import CausalGraph, CausalModelEnv, CausalWorldModel, RandomShootingPlanner
 
 
-def median_time(fn, repeats):
-    for _ in range(3):
-        fn()
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
 
 
 def main():
@@ -60,8 +49,8 @@ def main():
                 alive &= match < 1
             return acts[ret.argmax(), 0]
 
-        t_fast = median_time(lambda: planner(start.clone()), args.repeats)
-        t_ref = median_time(ref_plan, args.repeats)
+        t_fast = median_time(lambda: planner(start.clone()), args.repeats, warmup=3)
+        t_ref = median_time(ref_plan, args.repeats, warmup=3)
         print(f"{mode:4s} graph ({graph.num_edges:2d} edges): RandomShootingPlanner median {t_fast * 1e3:6.1f} ms; "
               f"loop-of-nn.GRU reference {t_ref * 1e3:6.1f} ms; ratio {t_ref / t_fast:4.1f}x")
 

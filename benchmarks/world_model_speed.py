@@ -9,24 +9,14 @@ median times of (a) forward + backward on a batch of 256 transitions and (b) an 
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
-
 import torch
 
 import grader_envs
+from timing import median_time
 from reference import LoopGRUWorldModel
 from torchrl_grader import CausalGraph, CausalWorldModel
 
 
-def median_time(fn, repeats):
-    fn()
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
 
 
 def onehot_obs(codes, k):
