@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 
@@ -66,6 +67,12 @@ def test_unknown_config_key_is_rejected():
 def test_bad_config_values_fail_at_start(tmp_path, override, match):
     with pytest.raises(ValueError, match=match):
         load_recipe().train(config([override, "logger.wandb=false", f"run_dir={tmp_path}"]))
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error on a machine without CUDA")
+def test_cuda_device_without_cuda_fails_at_start(tmp_path):
+    with pytest.raises(ValueError, match="device='cuda' was asked for"):
+        load_recipe().train(config(["device=cuda", "logger.wandb=false", f"run_dir={tmp_path}"]))
 
 
 def test_graph_modes_full_true_offline_random(tmp_path):
