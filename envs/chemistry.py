@@ -213,6 +213,20 @@ class ChemistryEnv(gym.Env):
                 nxt[v] = self.mechanism(v, after[None], state[v : v + 1])[0]
         return nxt
 
+    def batch_transition(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """Vectorised :meth:`transition`: ``states`` ``[B, N]``, ``actions`` ``[B]`` -> ``[B, N]``."""
+        states = np.asarray(states, dtype=np.int64)
+        obj, col = np.divmod(np.asarray(actions, dtype=np.int64), self.num_colors)
+        rows = np.arange(len(states))
+        after = states.copy()
+        after[rows, obj] = col
+        nxt = after.copy()
+        for v in range(self.num_objects):
+            hit = self.dag[obj, v]  # v is a direct child of the intervened object
+            if hit.any():
+                nxt[hit, v] = self.mechanism(v, after[hit], states[hit, v])
+        return nxt
+
     def derive_true_graph(self, max_contexts: int = 8192) -> CausalGraph:
         """The transition graph that the mechanisms implement (see module docstring).
 

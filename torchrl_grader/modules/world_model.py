@@ -214,7 +214,7 @@ class CausalWorldModel(TensorDictModuleBase):
         strides ``[S, n_lookup]`` that turn a sample's source codes into its row.
         """
         lookup = structure["lookup"]
-        key = (self.graph.version, id(self.graph), tuple(p._version for p in self.parameters()), tuple(lookup))
+        key = (self.graph.version, id(self.graph), self.weight_ih.device, tuple(p._version for p in self.parameters()), tuple(lookup))
         if self._table_cache is not None and self._table_cache[0] == key:
             return self._table_cache[1]
         own, others = structure["own"], structure["others"]
