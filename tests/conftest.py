@@ -12,6 +12,3 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 def _seed():
     torch.manual_seed(0)
 
-
-def onehot(codes: torch.Tensor, k: int) -> torch.Tensor:
-    return torch.nn.functional.one_hot(codes, k).float().flatten(-2) if codes.ndim > 1 else torch.nn.functional.one_hot(codes, k).float()

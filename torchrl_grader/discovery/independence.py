@@ -1,9 +1,9 @@
 """Vectorised chi-square / G independence tests between every (source, target) pair of nodes.
 
-All ``(M + N) * M`` contingency tables are built with one matrix product of one-hot blocks (the
-flat observations and actions already *are* one-hot), and every statistic, degree of freedom and
-p-value is computed in the same batched pass: no Python loop over pairs and no per-sample
-conversion.
+All ``(M + N) * M`` contingency tables are built at once (marginal: a matrix product of the one-hot
+blocks, which the flat observations and actions already are; conditional: one ``bincount`` per group
+of pairs), and every statistic, degree of freedom and p-value is computed in the same batched pass:
+no Python loop over pairs and no per-sample conversion.
 
 Two tests are offered:
 
