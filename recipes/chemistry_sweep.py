@@ -1,6 +1,6 @@
 """Runs the paper's Chemistry protocol over graphs x settings x graph modes x seeds, then tabulates.
 
-    python recipes/chemistry_sweep.py --seeds 0 1 2 3 4 --workers 2
+    python recipes/chemistry_sweep.py --seeds 0 1 2 3 4 --workers 2 --set eval.every_episodes=50
     python recipes/chemistry_sweep.py --table-only          # re-read finished runs and print the table
 
 Each run is ``recipes/grader.py`` in its own process (``OMP_NUM_THREADS=1`` so that ``--workers``
@@ -33,6 +33,8 @@ PAPER = {
     ("S", 5, "jungle"): (84.4, None), ("S", 5, "full"): (83.9, None),
 }
 TASKS = [("I", 10, g) for g in ("collider", "chain", "jungle", "full")] + [("S", 5, g) for g in ("collider", "chain", "jungle", "full")]
+TASK_NAMES = [f"{s}-{n}-{g}" for s, n, g in TASKS]
+GRAPH_MODES = ("discovered", "full", "true", "offline", "random_policy")
 
 
 def run_one(task, mode, seed, out: pathlib.Path, extra: list[str]) -> pathlib.Path:
@@ -94,8 +96,13 @@ def main():
     p.add_argument("--out", type=pathlib.Path, default=ROOT / "runs" / "sweeps" / "chemistry")
     p.add_argument("--results", type=pathlib.Path, default=ROOT / "results")
     p.add_argument("--table-only", action="store_true")
-    p.add_argument("overrides", nargs="*", help="extra Hydra overrides for every run")
+    p.add_argument("--set", dest="overrides", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="Hydra overrides for every run, e.g. --set eval.every_episodes=50 eval.episodes=20")
     args = p.parse_args()
+    for name, values, allowed in (("--modes", args.modes, GRAPH_MODES), ("--tasks", args.tasks or [], TASK_NAMES)):
+        unknown = [v for v in values if v not in allowed]
+        if unknown:
+            p.error(f"{name}: unknown {unknown}; allowed: {list(allowed)} (Hydra overrides go after --set)")
     tasks = TASKS if args.tasks is None else [t for t in TASKS if f"{t[0]}-{t[1]}-{t[2]}" in args.tasks]
     if not args.table_only:
         jobs = list(itertools.product(args.modes, args.seeds, tasks))
