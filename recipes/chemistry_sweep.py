@@ -6,7 +6,8 @@
 Each run is ``recipes/grader.py`` in its own process (``OMP_NUM_THREADS=1`` so that ``--workers``
 processes share the cores), written to ``<out>/<task>/<mode>/seed<k>``; a run whose ``summary.json``
 exists is not redone, so an interrupted sweep resumes where it stopped. The table (mean ± std over
-seeds of the final success rate, and SHD / precision / recall / F1 of the final graph) goes to
+seeds, population std, of the final success rate, and SHD / precision / recall / F1 of the final
+graph against the env's true graph; no graph metrics for the random policy) goes to
 ``<results>/chemistry.md`` and ``.csv`` beside the paper's GRADER numbers.
 """
 from __future__ import annotations
@@ -73,11 +74,10 @@ def table(out: pathlib.Path, modes, results: pathlib.Path) -> str:
             minutes = np.mean([s["wall_time_s"] for s in sums]) / 60
             paper_sr, paper_shd = PAPER[task]
             name = f"Chemistry-{task[0]} n={task[1]} {task[2]}"
-            rows.append(
-                f"| {name} | {mode} | {len(sums)} | {sr.mean():.1f} ± {sr.std():.1f} | {paper_sr} | "
-                f"{shd.mean():.2f} ± {shd.std():.2f} | {paper_shd if paper_shd is not None else '-'} | "
-                f"{prec:.2f} | {rec:.2f} | {f1:.2f} | {minutes:.1f} |"
-            )
+            graph_cells = (f"{shd.mean():.2f} ± {shd.std():.2f} | {paper_shd if paper_shd is not None else '-'} | "
+                           f"{prec:.2f} | {rec:.2f} | {f1:.2f}") if mode != "random_policy" else "- | - | - | - | -"
+            rows.append(f"| {name} | {mode} | {len(sums)} | {sr.mean():.1f} ± {sr.std():.1f} | {paper_sr} | "
+                        f"{graph_cells} | {minutes:.1f} |")
             csv.append(f"{name},{mode},{len(sums)},{sr.mean():.2f},{sr.std():.2f},{shd.mean():.2f},{shd.std():.2f},"
                        f"{prec:.3f},{rec:.3f},{f1:.3f},{paper_sr},{paper_shd if paper_shd is not None else ''}")
     md = "\n".join(rows)
