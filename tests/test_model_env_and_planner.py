@@ -188,3 +188,15 @@ def test_epsilon_greedy_planner_explores_only_when_random():
     assert (greedy == 2).all()
     with pytest.raises(ValueError, match="eps must lie in \\[0, 1\\]"):
         EpsilonGreedyPlanner(planner, eps=1.5)
+
+
+@pytest.mark.parametrize("kind", ["onehot", "categorical"])
+def test_categorical_cem_finds_optimal_first_action(kind):
+    from torchrl_grader.modules import CategoricalCEMPlanner
+
+    planner = CategoricalCEMPlanner(CounterEnv(kind), planning_horizon=3, num_candidates=30, optim_steps=3)
+    action = planner(TensorDict({"observation": torch.zeros(4, 1)}, [4]))["action"]
+    first = action.float().argmax(-1) if kind == "onehot" else action.squeeze(-1)
+    assert (first == 2).all()
+    with pytest.raises(ValueError, match="needs a OneHot or Categorical action spec"):
+        CategoricalCEMPlanner(CounterEnv("bounded"), 2, 10)

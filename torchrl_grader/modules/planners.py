@@ -9,7 +9,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules.planners import MPCPlannerBase
 
-__all__ = ["RandomShootingPlanner", "EpsilonGreedyPlanner", "SUPPORTED_ACTION_SPECS"]
+__all__ = ["RandomShootingPlanner", "CategoricalCEMPlanner", "EpsilonGreedyPlanner", "SUPPORTED_ACTION_SPECS"]
 
 SUPPORTED_ACTION_SPECS = (OneHot, Categorical, MultiOneHot, Bounded)
 
@@ -87,16 +87,18 @@ class RandomShootingPlanner(MPCPlannerBase):
         """Uniform actions of batch shape ``shape`` drawn from the action spec."""
         return self.action_spec.rand(torch.Size(shape))
 
-    @torch.no_grad()
-    def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
+    def returns(self, tensordict: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
+        """Discounted returns ``[*B, C]`` of the candidate sequences ``actions`` ``[*B, C, H, *A]``.
+
+        Rewards after a candidate's first ``done`` are ignored (the reward at that step is kept).
+        """
         batch = tensordict.batch_size
-        c, horizon = self.num_candidates, self.planning_horizon
-        actions = self.sample_actions(torch.Size([*batch, c, horizon]))  # [*B, C, H, *A]
+        c = actions.shape[len(batch)]
         td = tensordict.unsqueeze(len(batch)).expand(*batch, c).clone(recurse=False)
         ret = torch.zeros(*batch, c, device=actions.device)
         alive = torch.ones(*batch, c, dtype=torch.bool, device=actions.device)
         discount = 1.0
-        for t in range(horizon):
+        for t in range(actions.shape[len(batch) + 1]):
             td.set(self.action_key, actions.select(len(batch) + 1, t))
             td = self.env.step(td)
             reward = td.get(self.reward_key).reshape(*batch, c, -1).sum(-1)
@@ -105,14 +107,111 @@ class RandomShootingPlanner(MPCPlannerBase):
             alive = alive & ~done
             discount *= self.gamma
             td = td.get("next")
+        return ret
+
+    @staticmethod
+    def _argmax_random_ties(ret: torch.Tensor) -> torch.Tensor:
         best = ret.max(-1, keepdim=True).values
-        # Uniform tie-break: a random score among the maximisers only.
         noise = torch.rand(ret.shape, device=ret.device)
-        choice = torch.where(ret >= best, noise, torch.full_like(noise, -1.0)).argmax(-1)  # [*B]
-        first = actions.select(len(batch) + 1, 0)  # [*B, C, *A]
-        idx = choice.reshape(*batch, 1, *([1] * (first.ndim - len(batch) - 1)))
-        idx = idx.expand(*batch, 1, *first.shape[len(batch) + 1:])
-        return first.gather(len(batch), idx).squeeze(len(batch))
+        return torch.where(ret >= best, noise, torch.full_like(noise, -1.0)).argmax(-1)
+
+    @staticmethod
+    def _pick(values: torch.Tensor, choice: torch.Tensor, dim: int) -> torch.Tensor:
+        """``values[..., choice, ...]`` along ``dim`` (the candidate dim), one choice per batch element."""
+        idx = choice.reshape(*choice.shape, 1, *([1] * (values.ndim - dim - 1)))
+        return values.gather(dim, idx.expand(*choice.shape, 1, *values.shape[dim + 1:])).squeeze(dim)
+
+    @torch.no_grad()
+    def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
+        batch = tensordict.batch_size
+        actions = self.sample_actions(torch.Size([*batch, self.num_candidates, self.planning_horizon]))
+        choice = self._argmax_random_ties(self.returns(tensordict, actions))  # uniform tie-break
+        return self._pick(actions.select(len(batch) + 1, 0), choice, len(batch))
+
+
+class CategoricalCEMPlanner(RandomShootingPlanner):
+    """Cross-entropy method over a single categorical action (``OneHot`` or ``Categorical`` spec).
+
+    Keeps one categorical distribution per planning step (uniform at first); each of ``optim_steps``
+    iterations samples ``num_candidates`` sequences from it, rolls them out like
+    :class:`RandomShootingPlanner`, and moves the distribution towards the empirical distribution of
+    the ``top_k`` best sequences (``smoothing`` keeps part of the old one, ``min_prob`` keeps every
+    action possible). Returns the first action of the best sequence seen. TorchRL's ``CEMPlanner``
+    samples Gaussian actions and does not fit one-hot actions; this is its categorical counterpart.
+
+    Args:
+        env, planning_horizon, num_candidates: as :class:`RandomShootingPlanner`.
+
+    Keyword Args:
+        optim_steps (int): CEM iterations. Default 4.
+        top_k (int): elites per iteration. Default ``num_candidates // 10``.
+        smoothing (float): weight of the old distribution in each update. Default 0.5.
+        min_prob (float): share of the uniform distribution mixed into the elite frequencies. Default 0.1.
+        **kwargs: ``reward_key``, ``action_key``, ``gamma``, ``done_key``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_grader import CausalGraph, CausalModelEnv, CausalWorldModel, Node, NodeLayout
+        >>> from torchrl_grader.modules import CategoricalCEMPlanner
+        >>> layout = NodeLayout([Node("a", 2)], [Node("u", 2)])
+        >>> env = CausalModelEnv(CausalWorldModel(layout, CausalGraph.full(layout), hidden_size=8))
+        >>> planner = CategoricalCEMPlanner(env, planning_horizon=3, num_candidates=16, optim_steps=2)
+        >>> td = TensorDict({"observation": torch.tensor([1., 0.]), "desired_goal": torch.tensor([0., 1.])}, [])
+        >>> planner(env.reset(td))["action"].shape
+        torch.Size([2])
+    """
+
+    def __init__(self, env: EnvBase, planning_horizon: int, num_candidates: int, *, optim_steps: int = 4,
+                 top_k: int | None = None, smoothing: float = 0.5, min_prob: float = 0.1, **kwargs):
+        super().__init__(env, planning_horizon, num_candidates, **kwargs)
+        spec = self.action_spec
+        if not isinstance(spec, (OneHot, Categorical)):
+            raise ValueError(f"CategoricalCEMPlanner needs a OneHot or Categorical action spec, got {type(spec).__name__}.")
+        if optim_steps < 1:
+            raise ValueError(f"optim_steps must be >= 1, got {optim_steps}.")
+        self.top_k = max(1, num_candidates // 10) if top_k is None else top_k
+        if not 1 <= self.top_k <= num_candidates:
+            raise ValueError(f"top_k must lie in [1, num_candidates], got {self.top_k}.")
+        if not (0.0 <= smoothing < 1.0 and 0.0 <= min_prob <= 1.0):
+            raise ValueError(f"smoothing must lie in [0, 1) and min_prob in [0, 1], got {smoothing} and {min_prob}.")
+        self.optim_steps, self.smoothing, self.min_prob = optim_steps, smoothing, min_prob
+        self._n = spec.space.n
+
+    def _encode(self, idx: torch.Tensor) -> torch.Tensor:
+        spec = self.action_spec
+        if isinstance(spec, OneHot):
+            return torch.nn.functional.one_hot(idx, self._n).to(spec.dtype)
+        return idx.reshape(*idx.shape, *spec.shape).to(spec.dtype)
+
+    @torch.no_grad()
+    def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
+        batch = tensordict.batch_size
+        c, horizon, n = self.num_candidates, self.planning_horizon, self._n
+        probs = torch.full((*batch, horizon, n), 1.0 / n)
+        best_ret = torch.full(batch, -float("inf"))
+        best_first = None
+        for _ in range(self.optim_steps):
+            flat = probs.reshape(-1, n)
+            idx = torch.multinomial(flat, c, replacement=True).reshape(*batch, horizon, c).movedim(-1, len(batch))
+            actions = self._encode(idx)  # [*B, C, H, *A]
+            ret = self.returns(tensordict, actions)
+            choice = self._argmax_random_ties(ret)
+            it_best = ret.max(-1).values
+            first = self._pick(actions.select(len(batch) + 1, 0), choice, len(batch))
+            better = it_best > best_ret
+            if best_first is None:
+                best_first = first
+            else:
+                mask = better.reshape(*batch, *([1] * (first.ndim - len(batch))))
+                best_first = torch.where(mask, first, best_first)
+            best_ret = torch.maximum(best_ret, it_best)
+            elite = ret.topk(self.top_k, dim=-1).indices  # [*B, k]
+            elite_idx = idx.gather(len(batch), elite[..., None].expand(*batch, self.top_k, horizon))
+            freq = torch.nn.functional.one_hot(elite_idx, n).float().mean(len(batch))  # [*B, H, n]
+            target = (1 - self.min_prob) * freq + self.min_prob / n
+            probs = self.smoothing * probs + (1 - self.smoothing) * target
+        return best_first
 
 
 class EpsilonGreedyPlanner(TensorDictModuleBase):
