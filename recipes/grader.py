@@ -50,7 +50,7 @@ from torchrl_grader import (
     RandomShootingPlanner,
     discover,
 )
-from torchrl_grader.modules import EpsilonGreedyPlanner
+from torchrl_grader.modules import CategoricalCEMPlanner, EpsilonGreedyPlanner
 from torchrl_grader.record import MultiLogger
 from torchrl_grader.trainers import EvaluationHook, evaluate_success
 
@@ -65,6 +65,8 @@ def validate(cfg: DictConfig) -> None:
         cfg.graph_mode = "true"
     if cfg.graph_mode not in GRAPH_MODES:
         raise ValueError(f"graph_mode={cfg.graph_mode!r} is not one of {GRAPH_MODES}.")
+    if cfg.planner.kind not in ("random_shooting", "cem"):
+        raise ValueError(f"planner.kind={cfg.planner.kind!r} is not one of ('random_shooting', 'cem').")
     if cfg.planner.reward not in ("dense", "sparse"):
         raise ValueError(f"planner.reward={cfg.planner.reward!r} is not one of ('dense', 'sparse').")
     if cfg.train_episodes < 1:
@@ -128,7 +130,11 @@ def train(cfg: DictConfig) -> dict:
 
     world_model = CausalWorldModel(layout, graph, hidden_size=cfg.model.hidden_size).to(device)
     model_env = CausalModelEnv(world_model, action_spec=train_env.action_spec, reward_type=cfg.planner.reward, device=device)
-    planner = RandomShootingPlanner(model_env, cfg.planner.horizon, cfg.planner.num_candidates, gamma=cfg.planner.gamma)
+    if cfg.planner.kind == "cem":
+        planner = CategoricalCEMPlanner(model_env, cfg.planner.horizon, cfg.planner.num_candidates, gamma=cfg.planner.gamma,
+                                        optim_steps=cfg.planner.cem_iterations)
+    else:
+        planner = RandomShootingPlanner(model_env, cfg.planner.horizon, cfg.planner.num_candidates, gamma=cfg.planner.gamma)
 
     if cfg.graph_mode == "random_policy":
         test_policy = None  # env.rollout without a policy takes uniform actions

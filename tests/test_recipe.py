@@ -61,6 +61,7 @@ def test_unknown_config_key_is_rejected():
 @pytest.mark.parametrize("override, match", [
     ("graph_mode=bogus", "graph_mode='bogus' is not one of"),
     ("planner.reward=shaped", "planner.reward='shaped' is not one of"),
+    ("planner.kind=mppi", "planner.kind='mppi' is not one of"),
     ("env.graph=tree", "Unknown graph 'tree'"),
     ("env.setting=C", "no composition setting"),
 ])
@@ -78,7 +79,8 @@ def test_cuda_device_without_cuda_fails_at_start(tmp_path):
 def test_graph_modes_full_true_offline_random(tmp_path):
     recipe = load_recipe()
     for mode in ("full", "true", "offline", "random_policy"):
-        out = recipe.train(config([*TINY, f"graph_mode={mode}", "discovery.offline_episodes=5", "logger.wandb=false",
+        extra = ["planner.kind=cem", "planner.cem_iterations=2"] if mode == "true" else []
+        out = recipe.train(config([*TINY, *extra, f"graph_mode={mode}", "discovery.offline_episodes=5", "logger.wandb=false",
                                    f"run_dir={tmp_path / mode}"]))
         if mode == "full":
             assert out["graph_edges"] == 6 * 5  # a truly full graph, never the true one
