@@ -47,6 +47,30 @@ def test_same_outputs_as_per_node_gru_loop(chem, graph_kind):
     assert not torch.allclose(fast[:, 0, :5], ref_model(obs, act)[0], atol=1e-5, rtol=0)
 
 
+@pytest.mark.parametrize("graph_kind,limit", [("full", 0), ("full", 5), ("full", 200), ("full", 4000), ("nominal", 30), ("nominal", 125)])
+def test_prefix_tables_equal_the_recursion(graph_kind, limit):
+    """Without gradients, targets are split into full lookups, prefix tables + recursion and plain
+    recursion according to ``lookup_limit``; every split gives the reference outputs."""
+    env = grader_envs.ChemistryEnv(num_objects=5, graph="chain")
+    layout = env.node_layout
+    graph = CausalGraph.full(layout) if graph_kind == "full" else env.nominal_graph.clone()
+    model = CausalWorldModel(layout, graph, hidden_size=16, lookup_limit=limit)
+    structure = model._structure()
+    covered = {j: c for j, (_, c) in structure["prefix"].items()}
+    if (graph_kind, limit) == ("full", 200):  # own x 2 parents (125) fits, x 3 (625) does not
+        assert not structure["lookup"] and covered == {j: 2 for j in range(5)}
+    if (graph_kind, limit) == ("nominal", 125):  # obj0: own x action = 125; obj_j: own x obj_{j-1}, then x action
+        assert structure["lookup"] == [0] and covered == {j: 1 for j in range(1, 5)}
+    if limit == 0:
+        assert not structure["lookup"] and not structure["prefix"]
+    obs, act = random_batch(layout, 300, seed=3)
+    ref = LoopGRUWorldModel(model)(obs, act)
+    with torch.no_grad():
+        out = model.forward_params(obs, act)
+    for j in range(5):
+        torch.testing.assert_close(out[:, j, :5], ref[j], atol=1e-5, rtol=0)
+
+
 def test_lookup_tables_follow_parameter_and_graph_updates(chem):
     layout = chem.node_layout
     graph = chem.true_graph.clone()

@@ -144,10 +144,22 @@ class CausalWorldModel(TensorDictModuleBase):
         self.register_buffer("_out_valid", out_valid, persistent=False)
         self._structure_cache: tuple | None = None
         self._table_cache: tuple | None = None
+        self._weights_cache: dict = {}
         self.lookup_limit = lookup_limit
         # Runs of consecutive nodes of the same kind and size: one reshape + argmax per run.
         self._obs_runs = _runs(layout.state)
         self._act_runs = _runs(layout.action)
+        # A categorical block is one-hot, so one matmul with these "value index" matrices turns the
+        # flat observation and action into every categorical source's global value-table row
+        # (much cheaper than one argmax per block on a CPU).
+        for name, nodes, first in (("_row_index_obs", layout.state, 0), ("_row_index_act", layout.action, m)):
+            w = torch.zeros(sum(nd.size for nd in nodes), s)
+            start = 0
+            for i, nd in enumerate(nodes, start=first):
+                if nd.is_categorical:
+                    w[start:start + nd.size, i] = torch.arange(nd.size) + float(offsets[i])
+                start += nd.size
+            self.register_buffer(name, w, persistent=False)
 
     # ------------------------------------------------------------------------------------------
     def _structure(self):
@@ -165,6 +177,7 @@ class CausalWorldModel(TensorDictModuleBase):
         key = (id(self.graph), self.graph.version, self.weight_ih.device, self.lookup_limit)
         if self._structure_cache is not None and self._structure_cache[0] == key:
             return self._structure_cache[1]
+        self._weights_cache.clear()
         adj = self.graph.adjacency
         m = self._m
         diag = torch.arange(m)
@@ -172,99 +185,138 @@ class CausalWorldModel(TensorDictModuleBase):
         others = adj.clone()
         others[diag, diag] = False
         sizes = torch.tensor([nd.size for nd in self.layout.sources])
-        lookup = []
+        lookup, prefix = [], {}
         for j in range(m):
             srcs = ([j] if own[j] else []) + torch.nonzero(others[:, j]).flatten().tolist()
             combos = int(torch.prod(sizes[srcs])) if srcs else 1
             if bool(self._src_is_cat[srcs].all()) and combos <= self.lookup_limit:
                 lookup.append(j)
+                continue
+            # Longest categorical prefix of the input sequence (own value, then parents) whose joint
+            # values fit in the table: its hidden state is a table row, the recursion continues
+            # from there for the remaining parents only.
+            n, c = 0, 1
+            while n < len(srcs) and self._src_is_cat[srcs[n]] and c * int(sizes[srcs[n]]) <= self.lookup_limit:
+                c *= int(sizes[srcs[n]])
+                n += 1
+            covered = n - int(own[j])  # parent steps the table replaces
+            if covered >= 1:
+                prefix[j] = (srcs[:n], covered)
         device = self.weight_ih.device
+        rest = [j for j in range(m) if j not in lookup]
         out = {
             "recursive": self._plan(list(range(m)), own, others, device),
-            "rest": self._plan([j for j in range(m) if j not in lookup], own, others, device),
+            "rest": self._plan(rest, own, others, device, skip={j: cv for j, (_, cv) in prefix.items()}),
             "lookup": lookup,
+            "prefix": prefix,
             "own": own,
             "others": others,
         }
+        if out["rest"] is not None:
+            pos = {j: i for i, j in enumerate(out["rest"][0].tolist())}
+            out["prefix_pos"] = torch.tensor([pos[j] for j in prefix], dtype=torch.long, device=device)
         self._structure_cache = (key, out)
         return out
 
-    def _plan(self, targets: list[int], own, others, device):
+    def _plan(self, targets: list[int], own, others, device, skip: dict | None = None):
+        """Recursion plan of ``targets``; ``skip[j]`` leading parents of ``j`` are already folded
+        into its starting hidden state (prefix tables)."""
         if not targets:
             return None
+        skip = skip or {}
         t = torch.tensor(targets, dtype=torch.long)
-        counts = others[:, t].sum(0)
+        counts = others[:, t].sum(0) - torch.tensor([skip.get(j, 0) for j in targets], dtype=torch.long)
         perm = torch.sort(counts, descending=True, stable=True).indices
         order = t[perm]
         counts = counts[perm]
-        parents = [torch.nonzero(others[:, j]).flatten() for j in order.tolist()]
+        parents = [torch.nonzero(others[:, j]).flatten()[skip.get(j, 0):] for j in order.tolist()]
         steps = []
         for step in range(int(counts.max()) if len(counts) else 0):
             active = int((counts > step).sum())
             src = torch.stack([parents[r][step] for r in range(active)])
-            steps.append((active, src.to(device), bool(self._src_is_cat[src].all()), bool((~self._src_is_cat[src]).all())))
-        return order.to(device), own[order].to(device), steps
+            steps.append((
+                active, src.to(device), bool(self._src_is_cat[src].all()), bool((~self._src_is_cat[src]).all()),
+                (torch.arange(active) * self._num_values)[:, None].to(device),  # row offset of each target's gi table
+            ))
+        inverse = torch.argsort(order)  # un-permutes the output when ``targets`` are all of them
+        return order.to(device), own[order].to(device), steps, inverse.to(device)
 
     def _lookup_tables(self, structure):
-        """Prediction table of every lookup target over all its input values (no gradients).
+        """Tables of the lookup targets' predictions and of the prefix targets' hidden states over
+        all their (prefix) input values (no gradients).
 
         Rebuilt when the graph or any parameter changes (parameters' in-place version counters), so
         within a planning call and across the calls between two optimiser steps it is built once.
-        Returns the stacked rows ``[sum C_j, O]``, the row offset of each target and the mixed-radix
-        strides ``[S, n_lookup]`` that turn a sample's source codes into its row.
+        Returns ``{"lookup": ..., "prefix": ...}``, each ``None`` or ``(rows, row_offset per
+        target, mixed-radix strides [S, n_targets])``: a sample's source codes times the strides,
+        plus the target's offset, is its row. Lookup rows are prediction parameters ``[., O]``;
+        prefix rows are the GRU hidden state after the prefix ``[., H]``.
         """
-        lookup = structure["lookup"]
-        key = (self.graph.version, id(self.graph), self.weight_ih.device, tuple(p._version for p in self.parameters()), tuple(lookup))
+        lookup, prefix = structure["lookup"], structure["prefix"]
+        key = (self.graph.version, id(self.graph), self.weight_ih.device, tuple(p._version for p in self.parameters()))
         if self._table_cache is not None and self._table_cache[0] == key:
             return self._table_cache[1]
         own, others = structure["own"], structure["others"]
         emb = torch.tanh(self.cat_embedding)
         sizes = [nd.size for nd in self.layout.sources]
-        offsets = self._value_offset
-        tables, row_offsets = [], []
-        strides = torch.zeros(len(sizes), len(lookup), dtype=torch.long)
-        total = 0
-        for col, j in enumerate(lookup):
-            srcs = ([j] if own[j] else []) + torch.nonzero(others[:, j]).flatten().tolist()
+        device = self.weight_ih.device
+
+        def hidden_table(j, srcs):
+            off = self._value_offset
             if own[j]:
-                h = emb[offsets[j]:offsets[j] + sizes[j]]  # [K_own, H]
+                h = emb[off[j]:off[j] + sizes[j]]  # [K_own, H]
                 parents = srcs[1:]
             else:
                 h = emb.new_zeros(1, self.hidden_size)
                 parents = srcs
             for p in parents:
-                values = emb[offsets[p]:offsets[p] + sizes[p]]  # [K_p, H]
+                values = emb[off[p]:off[p] + sizes[p]]  # [K_p, H]
                 gi = values @ self.weight_ih[j].T + self.bias_ih[j]
                 gh = h @ self.weight_hh[j].T + self.bias_hh[j]
                 h = _gru_cell(gi[None], gh[:, None], h[:, None]).reshape(-1, self.hidden_size)
-            tables.append(h @ self.dec_weight[j].T + self.dec_bias[j])
-            stride = 1
-            for p in reversed(srcs):  # the last parent is the least significant digit
-                strides[p, col] = stride
-                stride *= sizes[p]
-            row_offsets.append(total)
-            total += tables[-1].shape[0]
-        device = self.weight_ih.device
-        out = (torch.cat(tables, 0), torch.tensor(row_offsets, device=device), strides.to(device))
+            return h
+
+        def stack(items):
+            if not items:
+                return None
+            tables, row_offsets, total = [], [], 0
+            strides = torch.zeros(len(sizes), len(items), dtype=torch.long)
+            for col, (srcs, rows) in enumerate(items):
+                stride = 1
+                for p in reversed(srcs):  # the last input is the least significant digit
+                    strides[p, col] = stride
+                    stride *= sizes[p]
+                tables.append(rows)
+                row_offsets.append(total)
+                total += rows.shape[0]
+            return torch.cat(tables, 0), torch.tensor(row_offsets, device=device), strides.to(device)
+
+        full = []
+        for j in lookup:
+            srcs = ([j] if own[j] else []) + torch.nonzero(others[:, j]).flatten().tolist()
+            full.append((srcs, hidden_table(j, srcs) @ self.dec_weight[j].T + self.dec_bias[j]))
+        out = {
+            "lookup": stack(full),
+            "prefix": stack([(srcs, hidden_table(j, srcs)) for j, (srcs, _) in prefix.items()]),
+        }
         self._table_cache = (key, out)
         return out
 
     def _source_values(self, observation: torch.Tensor, action: torch.Tensor):
         """Global value-table rows ``[B, S]`` of categorical sources (0 for continuous ones) and the
-        continuous values ``[B, S_cont, d]``."""
-        b = observation.shape[0]
-        rows, conts = [], []
+        continuous values ``[B, S_cont, d]``. Categorical blocks must be one-hot."""
+        rows = torch.addmm(
+            action @ self._row_index_act.to(action.dtype), observation, self._row_index_obs.to(observation.dtype)
+        ).long()
+        if not self._src_cont:
+            return rows, None
+        b, conts = observation.shape[0], []
         for flat, runs in ((observation, self._obs_runs), (action, self._act_runs)):
             for start, count, size, categorical in runs:
-                block = flat[:, start:start + count * size].reshape(b, count, size)
-                if categorical:
-                    rows.append(block.argmax(-1))
-                else:
-                    rows.append(torch.zeros(b, count, dtype=torch.long, device=flat.device))
+                if not categorical:
+                    block = flat[:, start:start + count * size].reshape(b, count, size)
                     conts.append(nn.functional.pad(block, (0, self._dc - size)))
-        rows = torch.cat(rows, -1) + self._value_offset
-        conts = torch.cat(conts, -2) if conts else None
-        return rows, conts
+        return rows, torch.cat(conts, -2)
 
     def forward_params(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Prediction parameters ``[*batch, M, O]`` (logits or mean/log-std, padded to ``O``)."""
@@ -274,56 +326,116 @@ class CausalWorldModel(TensorDictModuleBase):
         b, m = observation.shape[0], self._m
         structure = self._structure()
         rows, conts = self._source_values(observation, action)  # rows [B, S]
-        use_lookup = not torch.is_grad_enabled() and bool(structure["lookup"])
-        plan = structure["rest"] if use_lookup else structure["recursive"]
+        use_tables = not torch.is_grad_enabled() and bool(structure["lookup"] or structure["prefix"])
+        plan = structure["rest"] if use_tables else structure["recursive"]
         out = observation.new_empty(b, m, self._o)
-        if use_lookup:
-            table, row_offsets, strides = self._lookup_tables(structure)
+        h_start = None
+        if use_tables:
+            tables = self._lookup_tables(structure)
             codes = rows - self._value_offset
-            idx = (codes[:, :, None] * strides[None]).sum(1) + row_offsets  # [B, n_lookup]
-            out[:, structure["lookup"]] = table[idx]
+            if tables["lookup"] is not None:
+                table, row_offsets, strides = tables["lookup"]
+                out[:, structure["lookup"]] = table[_mixed_radix(codes, strides) + row_offsets]
+            if tables["prefix"] is not None:
+                table, row_offsets, strides = tables["prefix"]
+                h_start = (structure["prefix_pos"], table[(_mixed_radix(codes, strides) + row_offsets).T])  # [n_p, B, H]
         if plan is not None:
-            order, own, steps = plan
-            out[:, order] = self._recurse(observation, rows, conts, order, own, steps).transpose(0, 1)
+            order, own, steps, inverse = plan
+            res = self._recurse(observation, rows, conts, order, own, steps, h_start)
+            if use_tables:
+                out[:, order] = res.transpose(0, 1)
+            else:  # every target recursed: un-permute with a gather (cheap backward)
+                out = res.index_select(0, inverse).transpose(0, 1)
         return out.reshape(*batch_shape, m, self._o)
 
-    def _recurse(self, observation, rows, conts, order, own, steps):
-        """Batched GRU recursion of the targets ``order``; returns ``[len(order), B, O]``."""
+    def _recurse(self, observation, rows, conts, order, own, steps, h_start=None):
+        """Batched GRU recursion of the targets ``order``; returns ``[len(order), B, O]``.
+
+        Written for autograd's cost on small tensors: every gather is an ``index_select`` (its
+        backward is an ``index_add``, not the sort-based ``index_put`` of advanced indexing), every
+        split of a tensor is ``split``/``chunk`` (backward: one ``cat``, no zero-filled copies), the
+        recurrent bias of the r/z gates is folded into the input-gate table, and the cell is five
+        ops (``baddbmm`` x2, ``sigmoid``, ``addcmul`` + ``tanh``, ``lerp``).
+        """
         b, k, h, nv = observation.shape[0], len(order), self.hidden_size, self._num_values
         emb = torch.tanh(self.cat_embedding)  # [V, H]
         cont_emb = (
             torch.tanh(torch.einsum("bsd,shd->bsh", conts, self.cont_weight) + self.cont_bias)
             if conts is not None else None
         )
-        w_ih, b_ih = self.weight_ih[order], self.bias_ih[order]
-        w_hh, b_hh = self.weight_hh[order], self.bias_hh[order]
+        w = self._recursion_weights(order, emb, any(not step[3] for step in steps))
+        w_ih, w_hh_rz, w_hh_n, b_hh_n, b_in, gi_table = (
+            w["w_ih"], w["w_hh_rz"], w["w_hh_n"], w["b_hh_n"], w["b_in"], w["gi_table"]
+        )
         tgt_cat = self._src_is_cat[order]
-        h0 = emb[rows[:, order].T] if nv else observation.new_zeros(k, b, h)  # [k, B, H]
+        if nv:
+            h0 = emb.index_select(0, rows.index_select(1, order).T.reshape(-1)).view(k, b, h)
+        else:
+            h0 = observation.new_zeros(k, b, h)
         if cont_emb is not None and (~tgt_cat).any():
             h0 = torch.where(tgt_cat[:, None, None], h0, cont_emb[:, self._cont_pos[order]].transpose(0, 1))
         hcur = h0 * own[:, None, None].to(h0.dtype)
-        gi_table = None
-        if steps and not all(all_cont for _, _, _, all_cont in steps):
-            # Input-gate term of every (target, categorical value): [k, V, 3H], gathered per sample.
-            gi_table = torch.baddbmm(b_ih[:, None, :], emb.expand(k, -1, -1), w_ih.transpose(1, 2)).reshape(k * max(nv, 1), 3 * h)
+        if h_start is not None:  # hidden states after the table-covered prefixes (no gradients)
+            hcur[h_start[0]] = h_start[1]
+        prefix = {}  # weights of the first `active` targets, sliced once per distinct prefix
+
+        def weights(active):
+            if active not in prefix:
+                prefix[active] = (w_hh_rz[:active], w_hh_n[:active], b_hh_n[:active], w_ih[:active], b_in[:active])
+            return prefix[active]
+
         finished = []
-        for active, src, all_cat, all_cont in steps:
+        for active, src, all_cat, all_cont, value_offset in steps:
             if active < hcur.shape[0]:
-                finished.append(hcur[active:])
-                hcur = hcur[:active]
-            gh = torch.baddbmm(b_hh[:active, None, :], hcur, w_hh[:active].transpose(1, 2))
+                hcur, done = hcur.split([active, hcur.shape[0] - active])
+                finished.append(done)
+            wrz, wn, bn, wi, bi = weights(active)
             gi = None
             if not all_cont:
-                idx = rows[:, src].T + torch.arange(active, device=rows.device)[:, None] * nv  # [active, B]
-                gi = gi_table[idx]
+                idx = rows.index_select(1, src).T + value_offset
+                gi = gi_table.index_select(0, idx.reshape(-1)).view(active, b, 3 * h)
             if not all_cat:
                 x = cont_emb[:, self._cont_pos[src]].transpose(0, 1)  # [active, B, H]
-                gi_c = torch.baddbmm(b_ih[:active, None, :], x, w_ih[:active].transpose(1, 2))
+                gi_c = torch.baddbmm(bi[:, None, :], x, wi.transpose(1, 2))
                 gi = gi_c if gi is None else torch.where(self._src_is_cat[src][:, None, None], gi, gi_c)
-            hcur = _gru_cell(gi, gh, hcur)
+            gi_rz, gi_n = gi.split([2 * h, h], -1)
+            r, z = torch.sigmoid(torch.baddbmm(gi_rz, hcur, wrz)).chunk(2, -1)
+            n = torch.tanh(torch.addcmul(gi_n, r, torch.baddbmm(bn, hcur, wn)))
+            hcur = torch.lerp(n, hcur, z)
         finished.append(hcur)
         hs = torch.cat(finished[::-1], 0) if len(finished) > 1 else hcur  # plan order
-        return torch.baddbmm(self.dec_bias[order][:, None, :], hs, self.dec_weight[order].transpose(1, 2))
+        return torch.baddbmm(w["dec_bias"], hs, w["dec_weight"])
+
+    def _recursion_weights(self, order, emb, need_gi_table: bool):
+        """Per-target weights of the recursion in plan order, and the input-gate table.
+
+        Without gradients they only change with the parameters, so they are cached on the
+        parameters' version counters (planning calls reuse them between optimiser steps).
+        """
+        key = None
+        if not torch.is_grad_enabled():
+            key = (id(order), id(self.graph), self.graph.version, self.weight_ih.device, need_gi_table,
+                   tuple(p._version for p in self.parameters()))
+            cached = self._weights_cache.get(id(order))
+            if cached is not None and cached[0] == key:
+                return cached[1]
+        h, k, nv = self.hidden_size, len(order), self._num_values
+        w_hh_rz, w_hh_n = self.weight_hh.index_select(0, order).transpose(1, 2).split([2 * h, h], -1)
+        b_hh_rz, b_hh_n = self.bias_hh.index_select(0, order).split([2 * h, h], -1)
+        w_ih = self.weight_ih.index_select(0, order)
+        # Input-gate bias with the recurrent r/z bias folded in: r, z = sigmoid(gi_rz + W_hrz h).
+        b_in = self.bias_ih.index_select(0, order) + nn.functional.pad(b_hh_rz, (0, h))
+        out = {
+            "w_ih": w_ih, "w_hh_rz": w_hh_rz, "w_hh_n": w_hh_n, "b_hh_n": b_hh_n[:, None, :], "b_in": b_in,
+            "dec_bias": self.dec_bias.index_select(0, order)[:, None, :],
+            "dec_weight": self.dec_weight.index_select(0, order).transpose(1, 2),
+            # Input-gate term of every (target, categorical value): [k * V, 3H], gathered per sample.
+            "gi_table": torch.baddbmm(b_in[:, None, :], emb.expand(k, -1, -1), w_ih.transpose(1, 2)).view(k * nv, 3 * h)
+            if need_gi_table and nv else None,
+        }
+        if key is not None:
+            self._weights_cache[id(order)] = (key, out)
+        return out
 
     # ------------------------------------------------------------------------------------------
     def params_to_observation(self, params: torch.Tensor) -> torch.Tensor:
@@ -333,7 +445,8 @@ class CausalWorldModel(TensorDictModuleBase):
             p = params[..., j:j + count, :size]
             j += count
             if categorical:
-                blocks.append(nn.functional.one_hot(p.argmax(-1), size).to(params.dtype).flatten(-2))
+                eye = torch.eye(size, dtype=params.dtype, device=params.device)
+                blocks.append(eye.index_select(0, p.argmax(-1).flatten()).view(*p.shape[:-2], count * size))
             else:
                 blocks.append(p.flatten(-2))
         return torch.cat(blocks, -1) if len(blocks) > 1 else blocks[0]
@@ -354,6 +467,11 @@ class CausalWorldModel(TensorDictModuleBase):
         return tensordict_out
 
 
+def _mixed_radix(codes: torch.Tensor, strides: torch.Tensor) -> torch.Tensor:
+    """``codes @ strides`` for integer tensors, done in float64 (exact here, and BLAS-fast)."""
+    return (codes.double() @ strides.double()).long()
+
+
 def _runs(nodes) -> list[tuple[int, int, int, bool]]:
     """``(start, count, size, categorical)`` runs of consecutive same-kind, same-size nodes."""
     runs, start = [], 0
@@ -370,7 +488,8 @@ def _runs(nodes) -> list[tuple[int, int, int, bool]]:
 def _gru_cell(gi: torch.Tensor, gh: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
     """PyTorch's GRU update from precomputed input and recurrent terms (gate order r, z, n)."""
     hs = h.shape[-1]
-    rz = torch.sigmoid(gi[..., : 2 * hs] + gh[..., : 2 * hs])
-    r, z = rz[..., :hs], rz[..., hs:]
-    n = torch.tanh(gi[..., 2 * hs:] + r * gh[..., 2 * hs:])
-    return n + z * (h - n)
+    gi_rz, gi_n = gi.split([2 * hs, hs], -1)
+    gh_rz, gh_n = gh.split([2 * hs, hs], -1)
+    r, z = torch.sigmoid(gi_rz + gh_rz).chunk(2, -1)
+    n = torch.tanh(torch.addcmul(gi_n, r, gh_n))
+    return torch.lerp(n, h, z)
