@@ -50,13 +50,14 @@ from torchrl_grader import (
     RandomShootingPlanner,
     discover,
 )
-from torchrl_grader.modules import CategoricalCEMPlanner, EpsilonGreedyPlanner
+from torchrl_grader.modules import BeamSearchPlanner, CategoricalCEMPlanner, EpsilonGreedyPlanner
 from torchrl_grader.record import MultiLogger
 from torchrl_grader.trainers import EvaluationHook, evaluate_success
 
 log = logging.getLogger("grader")
 
 GRAPH_MODES = ("discovered", "full", "true", "offline", "random_policy")
+PLANNERS = ("random_shooting", "cem", "beam")
 
 
 def validate(cfg: DictConfig) -> None:
@@ -65,8 +66,8 @@ def validate(cfg: DictConfig) -> None:
         cfg.graph_mode = "true"
     if cfg.graph_mode not in GRAPH_MODES:
         raise ValueError(f"graph_mode={cfg.graph_mode!r} is not one of {GRAPH_MODES}.")
-    if cfg.planner.kind not in ("random_shooting", "cem"):
-        raise ValueError(f"planner.kind={cfg.planner.kind!r} is not one of ('random_shooting', 'cem').")
+    if cfg.planner.kind not in PLANNERS:
+        raise ValueError(f"planner.kind={cfg.planner.kind!r} is not one of {PLANNERS}.")
     if cfg.planner.reward not in ("dense", "sparse"):
         raise ValueError(f"planner.reward={cfg.planner.reward!r} is not one of ('dense', 'sparse').")
     if cfg.train_episodes < 1:
@@ -130,7 +131,9 @@ def train(cfg: DictConfig) -> dict:
 
     world_model = CausalWorldModel(layout, graph, hidden_size=cfg.model.hidden_size).to(device)
     model_env = CausalModelEnv(world_model, action_spec=train_env.action_spec, reward_type=cfg.planner.reward, device=device)
-    if cfg.planner.kind == "cem":
+    if cfg.planner.kind == "beam":
+        planner = BeamSearchPlanner(model_env, cfg.planner.horizon, cfg.planner.beam_width, gamma=cfg.planner.gamma)
+    elif cfg.planner.kind == "cem":
         planner = CategoricalCEMPlanner(model_env, cfg.planner.horizon, cfg.planner.num_candidates, gamma=cfg.planner.gamma,
                                         optim_steps=cfg.planner.cem_iterations)
     else:

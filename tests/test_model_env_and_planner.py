@@ -200,3 +200,62 @@ def test_categorical_cem_finds_optimal_first_action(kind):
     assert (first == 2).all()
     with pytest.raises(ValueError, match="needs a OneHot or Categorical action spec"):
         CategoricalCEMPlanner(CounterEnv("bounded"), 2, 10)
+
+
+class LockEnv(EnvBase):
+    """Combination lock: 10 actions, the code 3-1-4-1 opens it (reward 1, done); any wrong digit
+    resets the progress. Rewards are 0 until the lock opens, so only a search that keeps distinct
+    states finds the code; 200 random sequences of 4 digits find it with probability ~2%."""
+
+    code = (3, 1, 4, 1)
+
+    def __init__(self):
+        super().__init__(batch_size=torch.Size([]))
+        self._batch_locked = False
+        self.observation_spec = Composite(observation=Unbounded(1))
+        self.action_spec = OneHot(10)
+        self.reward_spec = Unbounded(1)
+
+    def _reset(self, td=None):
+        shape = td.batch_size if td is not None else torch.Size([])
+        return TensorDict({"observation": torch.zeros(*shape, 1)}, shape)
+
+    def _step(self, td):
+        progress = td["observation"].long()
+        digit = td["action"].long().argmax(-1, keepdim=True)
+        expected = torch.tensor(self.code)[progress.clamp(max=3)]
+        progress = torch.where(digit == expected, progress + 1, torch.zeros_like(progress))
+        done = progress == 4
+        return TensorDict({"observation": progress.float(), "reward": done.float(), "done": done,
+                           "terminated": done.clone()}, td.batch_size)
+
+    def _set_seed(self, seed):
+        return None
+
+
+def test_beam_search_finds_deceptive_plan_random_shooting_misses():
+    from torchrl_grader.modules import BeamSearchPlanner
+
+    td = TensorDict({"observation": torch.zeros(4, 1)}, [4])
+    beam = BeamSearchPlanner(LockEnv(), planning_horizon=4, beam_width=6)
+    assert (beam(td.clone())["action"].long().argmax(-1) == 3).all()
+    # from progress 2 the next digit is 4
+    assert beam(TensorDict({"observation": torch.full((1,), 2.0)}, []))["action"].long().argmax().item() == 4
+    torch.manual_seed(0)
+    rs = RandomShootingPlanner(LockEnv(), planning_horizon=4, num_candidates=200)
+    firsts = rs(td.clone())["action"].long().argmax(-1)
+    assert not (firsts == 3).all()  # all-zero returns: random shooting picks at random
+
+
+@pytest.mark.parametrize("kind", ["onehot", "categorical"])
+def test_beam_search_counter_env_and_errors(kind):
+    from torchrl_grader.modules import BeamSearchPlanner
+
+    planner = BeamSearchPlanner(CounterEnv(kind), planning_horizon=3, beam_width=3)
+    action = planner(TensorDict({"observation": torch.zeros(2, 1)}, [2]))["action"]
+    first = action.float().argmax(-1) if kind == "onehot" else action.squeeze(-1)
+    assert (first == 2).all()
+    with pytest.raises(ValueError, match="needs a OneHot or Categorical action spec"):
+        BeamSearchPlanner(CounterEnv("bounded"), 2, 4)
+    with pytest.raises(ValueError, match="must be >= 1"):
+        BeamSearchPlanner(CounterEnv(kind), 2, 0)

@@ -1,4 +1,4 @@
-from .planners import CategoricalCEMPlanner, EpsilonGreedyPlanner, RandomShootingPlanner
+from .planners import BeamSearchPlanner, CategoricalCEMPlanner, EpsilonGreedyPlanner, RandomShootingPlanner
 from .world_model import CausalWorldModel
 
-__all__ = ["CausalWorldModel", "RandomShootingPlanner", "CategoricalCEMPlanner", "EpsilonGreedyPlanner"]
+__all__ = ["CausalWorldModel", "RandomShootingPlanner", "CategoricalCEMPlanner", "BeamSearchPlanner", "EpsilonGreedyPlanner"]

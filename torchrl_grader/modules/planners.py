@@ -9,7 +9,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules.planners import MPCPlannerBase
 
-__all__ = ["RandomShootingPlanner", "CategoricalCEMPlanner", "EpsilonGreedyPlanner", "SUPPORTED_ACTION_SPECS"]
+__all__ = ["RandomShootingPlanner", "CategoricalCEMPlanner", "BeamSearchPlanner", "EpsilonGreedyPlanner", "SUPPORTED_ACTION_SPECS"]
 
 SUPPORTED_ACTION_SPECS = (OneHot, Categorical, MultiOneHot, Bounded)
 
@@ -212,6 +212,109 @@ class CategoricalCEMPlanner(RandomShootingPlanner):
             target = (1 - self.min_prob) * freq + self.min_prob / n
             probs = self.smoothing * probs + (1 - self.smoothing) * target
         return best_first
+
+
+class BeamSearchPlanner(CategoricalCEMPlanner):
+    """Beam search over imagined states for a single categorical action (``OneHot``/``Categorical``).
+
+    At each of ``planning_horizon`` depths every kept state is expanded by *every* action in one
+    batched ``env.step``; expansions are scored by their discounted return so far (rewards after a
+    ``done`` are ignored, finished branches keep their score), branches reaching the same
+    ``dedupe_key`` value keep only the best one, and the ``beam_width`` best distinct branches are
+    kept (ties broken at random). Returns the first action of the best branch.
+
+    Why it exists: with few actions and deceptive dense rewards (Chemistry: intervening on a parent
+    scrambles its children, so the right plan looks bad half-way), random shooting cannot find the
+    long plans a goal needs, even with the exact dynamics as its model; deduplicated beam search does
+    (``benchmarks/planning_ceiling.py``). Its cost per call is ``planning_horizon x beam_width x
+    n_actions`` model steps in ``planning_horizon`` batched calls.
+
+    Args:
+        env (EnvBase): env to plan in; must not be batch-locked and must keep its whole state in the
+            tensordict (every TorchRL model-based env does), since branches are stepped from copies.
+        planning_horizon (int): search depth.
+        beam_width (int): branches kept per depth.
+
+    Keyword Args:
+        dedupe_key (NestedKey or None): key of the next tensordict identifying a state (default
+            ``"observation"``); ``None`` keeps duplicates.
+        **kwargs: ``reward_key``, ``action_key``, ``gamma``, ``done_key``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_grader import CausalGraph, CausalModelEnv, CausalWorldModel, Node, NodeLayout
+        >>> from torchrl_grader.modules import BeamSearchPlanner
+        >>> layout = NodeLayout([Node("a", 2)], [Node("u", 2)])
+        >>> env = CausalModelEnv(CausalWorldModel(layout, CausalGraph.full(layout), hidden_size=8))
+        >>> planner = BeamSearchPlanner(env, planning_horizon=3, beam_width=4)
+        >>> td = TensorDict({"observation": torch.tensor([1., 0.]), "desired_goal": torch.tensor([0., 1.])}, [])
+        >>> planner(env.reset(td))["action"].shape
+        torch.Size([2])
+    """
+
+    def __init__(self, env: EnvBase, planning_horizon: int, beam_width: int, *,
+                 dedupe_key: NestedKey | None = "observation", **kwargs):
+        super().__init__(env, planning_horizon, beam_width, optim_steps=1, top_k=1, **kwargs)
+        self.beam_width = beam_width
+        self.dedupe_key = dedupe_key
+
+    @staticmethod
+    def _state_hash(x: torch.Tensor) -> torch.Tensor:
+        """A float64 fingerprint of each row of ``x`` ``[B, K, ...]`` (fixed projection)."""
+        flat = x.reshape(*x.shape[:2], -1).double()
+        w = torch.sin(torch.arange(1, flat.shape[-1] + 1, dtype=torch.float64, device=x.device) * 12.9898) * 43758.5453
+        return flat @ (w - torch.floor(w) + 0.5)
+
+    @torch.no_grad()
+    def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
+        batch = tensordict.batch_size
+        td = tensordict.reshape(-1)
+        b, n, width = td.shape[0], self._n, self.beam_width
+        device = td.device if td.device is not None else torch.device("cpu")
+        all_actions = self._encode(torch.arange(n, device=device))  # [n, *A]
+        action_shape = all_actions.shape[1:]
+        rows = torch.arange(b, device=device)[:, None]
+        beam = td.unsqueeze(1)  # [B, 1]
+        first = torch.full((b, 1), -1, dtype=torch.long, device=device)
+        score = torch.zeros(b, 1, device=device)
+        alive = torch.ones(b, 1, dtype=torch.bool, device=device)
+        discount = 1.0
+        for _ in range(self.planning_horizon):
+            w = beam.shape[1]
+            exp = beam.unsqueeze(2).expand(b, w, n).reshape(b, w * n).clone(recurse=False)
+            exp.set(self.action_key, all_actions.expand(b, w, n, *action_shape).reshape(b, w * n, *action_shape))
+            exp = self.env.step(exp)
+            reward = exp.get(self.reward_key).reshape(b, w * n, -1).sum(-1)
+            done = exp.get(self.done_key).reshape(b, w * n, -1).any(-1)
+            live = alive.repeat_interleave(n, 1)
+            sc = score.repeat_interleave(n, 1) + discount * torch.where(live, reward, torch.zeros_like(reward))
+            # A finished branch is carried on by one expansion only, its score frozen.
+            carried = live | (torch.arange(n, device=device).repeat(w)[None] == 0)
+            sc = torch.where(carried, sc, torch.full_like(sc, -float("inf")))
+            fst = first.repeat_interleave(n, 1)
+            fst = torch.where(fst >= 0, fst, torch.arange(n, device=device).repeat(w)[None])
+            nxt = exp.get("next")
+            # Random tie-break, then best-first; a stable sort by state keeps each state's best first.
+            order = torch.rand(sc.shape, device=device).argsort(-1)
+            order = order.gather(-1, sc.gather(-1, order).argsort(dim=-1, descending=True, stable=True))
+            if self.dedupe_key is not None:
+                key = self._state_hash(nxt.get(self.dedupe_key)).gather(-1, order)
+                by_key = key.argsort(dim=-1, stable=True)
+                sorted_key = key.gather(-1, by_key)
+                first_of_state = torch.ones_like(sorted_key, dtype=torch.bool)
+                first_of_state[:, 1:] = sorted_key[:, 1:] != sorted_key[:, :-1]
+                distinct = torch.empty_like(first_of_state).scatter_(-1, by_key, first_of_state)
+                # distinct states first (in score order), duplicates after them
+                order = order.gather(-1, (~distinct).to(torch.int8).argsort(dim=-1, stable=True))
+            keep = order[:, : min(width, w * n)]
+            beam = nxt[rows, keep]
+            first, score = fst.gather(-1, keep), sc.gather(-1, keep)
+            alive = (live & ~done).gather(-1, keep)
+            discount *= self.gamma
+        best = self._argmax_random_ties(score)
+        action = all_actions[first.gather(-1, best[:, None]).squeeze(-1)]
+        return action.reshape(*batch, *action_shape)
 
 
 class EpsilonGreedyPlanner(TensorDictModuleBase):

@@ -1,5 +1,6 @@
-kind: random_shooting # random_shooting (the paper's) | cem (CategoricalCEMPlanner, same candidates per iteration)
-cem_iterations: 4
+kind: random_shooting # random_shooting (the paper's) | cem (CategoricalCEMPlanner) | beam (BeamSearchPlanner)
+cem_iterations: 4     # kind=cem: CEM iterations of num_candidates sequences each
+beam_width: 128       # kind=beam: distinct branches kept per depth (cost: horizon x width x n_actions steps)
 horizon: 5
 num_candidates: 700
 gamma: 0.99
