@@ -15,11 +15,30 @@ from gymnasium.envs.registration import register, registry
 
 from .chemistry import GRAPHS as CHEMISTRY_GRAPHS
 from .chemistry import ChemistryEnv
+from .stack import StackEnv
 
-__all__ = ["ChemistryEnv", "CHEMISTRY_GRAPHS", "make_chemistry"]
+__all__ = ["ChemistryEnv", "CHEMISTRY_GRAPHS", "StackEnv", "make_chemistry", "registered_ids"]
 
-if "grader/Chemistry-v0" not in registry:
-    register(id="grader/Chemistry-v0", entry_point="grader_envs.chemistry:ChemistryEnv")
+
+def _register(env_id: str, entry_point: str, **kwargs) -> None:
+    if env_id not in registry:
+        register(id=env_id, entry_point=entry_point, kwargs=kwargs)
+
+
+_register("grader/Chemistry-v0", "grader_envs.chemistry:ChemistryEnv")
+for _setting in ("I", "S"):
+    for _split in ("train", "test"):
+        _register(f"grader/Chemistry-{_setting}-{_split}-v0", "grader_envs.chemistry:ChemistryEnv", setting=_setting, split=_split)
+# Stack: the generic id takes setting/split as keyword arguments; one id per setting and split too.
+_register("grader/Stack-v0", "grader_envs.stack:StackEnv")
+for _setting in ("I", "S", "C"):
+    for _split in ("train", "test"):
+        _register(f"grader/Stack-{_setting}-{_split}-v0", "grader_envs.stack:StackEnv", setting=_setting, split=_split)
+
+
+def registered_ids() -> list[str]:
+    """Every ``grader/`` env id."""
+    return sorted(k for k in registry if k.startswith("grader/"))
 
 
 def make_chemistry(**kwargs) -> ChemistryEnv:

@@ -83,7 +83,7 @@ def seed_everything(seed: int) -> None:
 
 
 def make_env(cfg: DictConfig, split: str, graph: CausalGraph | None, seed: int):
-    kwargs = {k: v for k, v in OmegaConf.to_container(cfg.env).items() if k not in ("name", "id")}
+    kwargs = {k: v for k, v in OmegaConf.to_container(cfg.env).items() if k not in ("name", "id", "tag", "description")}
     base = GymEnv(cfg.env.id, split=split, **kwargs)
     base.set_seed(seed)
     return TransformedEnv(base, CausalMaskTransform(graph)) if graph is not None else base
@@ -300,7 +300,7 @@ def _plot_curves(history, path):
 def main(cfg: DictConfig) -> None:
     summary = train(cfg)
     print(
-        f"\nGRADER on {summary['env']} ({cfg.env.num_objects} objects, {cfg.env.graph}), graph_mode={cfg.graph_mode}, seed={cfg.seed}\n"
+        f"\nGRADER on {summary['env']} ({cfg.env.description}), graph_mode={cfg.graph_mode}, seed={cfg.seed}\n"
         f"  success rate: {summary['success_rate']:.3f} over {summary['test_episodes']} test episodes\n"
         f"  discovered graph: SHD {summary['shd']} vs the true graph "
         f"(precision {summary['precision']:.2f}, recall {summary['recall']:.2f}, F1 {summary['f1']:.2f}); "

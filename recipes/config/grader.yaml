@@ -1,5 +1,6 @@
 # GRADER on Chemistry (paper Algorithm 1). Override any key on the command line, e.g.
 #   python recipes/grader.py env.num_objects=10 env.graph=collider seed=3 train_episodes=200
+# Other envs with their paper hyper-parameters: python recipes/grader.py +experiment=stack env.setting=C
 defaults:
   - env: chemistry
   - model: gru
@@ -24,9 +25,9 @@ run_dir: ${hydra:runtime.output_dir}
 
 hydra:
   run:
-    dir: runs/grader/${env.name}-${env.setting}-n${env.num_objects}-${env.graph}/${graph_mode}/seed${seed}-${now:%Y%m%d-%H%M%S}
+    dir: runs/grader/${env.name}-${env.tag}/${graph_mode}/seed${seed}-${now:%Y%m%d-%H%M%S}
   sweep:
     dir: runs/grader/multirun-${now:%Y%m%d-%H%M%S}
-    subdir: ${env.name}-${env.setting}-n${env.num_objects}-${env.graph}-${graph_mode}-seed${seed}
+    subdir: ${env.name}-${env.tag}-${graph_mode}-seed${seed}
   job:
     chdir: false

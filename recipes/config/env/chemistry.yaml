@@ -1,4 +1,6 @@
 name: Chemistry
+tag: ${env.setting}-n${env.num_objects}-${env.graph}   # run-folder name part
+description: ${env.num_objects} objects, ${env.graph} graph
 id: grader/Chemistry-v0
 num_objects: 5
 num_colors: 5
