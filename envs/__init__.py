@@ -16,8 +16,9 @@ from gymnasium.envs.registration import register, registry
 from .chemistry import GRAPHS as CHEMISTRY_GRAPHS
 from .chemistry import ChemistryEnv
 from .stack import StackEnv
+from .unlock import UnlockEnv
 
-__all__ = ["ChemistryEnv", "CHEMISTRY_GRAPHS", "StackEnv", "make_chemistry", "registered_ids"]
+__all__ = ["ChemistryEnv", "CHEMISTRY_GRAPHS", "StackEnv", "UnlockEnv", "make_chemistry", "registered_ids"]
 
 
 def _register(env_id: str, entry_point: str, **kwargs) -> None:
@@ -34,6 +35,10 @@ _register("grader/Stack-v0", "grader_envs.stack:StackEnv")
 for _setting in ("I", "S", "C"):
     for _split in ("train", "test"):
         _register(f"grader/Stack-{_setting}-{_split}-v0", "grader_envs.stack:StackEnv", setting=_setting, split=_split)
+_register("grader/Unlock-v0", "grader_envs.unlock:UnlockEnv")
+for _setting in ("I", "S", "C"):
+    for _split in ("train", "test"):
+        _register(f"grader/Unlock-{_setting}-{_split}-v0", "grader_envs.unlock:UnlockEnv", setting=_setting, split=_split)
 
 
 def registered_ids() -> list[str]:

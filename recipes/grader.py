@@ -107,6 +107,7 @@ def train(cfg: DictConfig) -> dict:
     base = probe.unwrapped if hasattr(probe, "unwrapped") else probe._env.unwrapped
     layout, true_graph = base.node_layout, base.true_graph
     nominal_graph = getattr(base, "nominal_graph", None)
+    goal_nodes = getattr(base, "goal_nodes", None)  # default: the whole state is the goal
     probe.close()
 
     if cfg.graph_mode == "true":
@@ -130,7 +131,8 @@ def train(cfg: DictConfig) -> dict:
     logger = MultiLogger(loggers)
 
     world_model = CausalWorldModel(layout, graph, hidden_size=cfg.model.hidden_size).to(device)
-    model_env = CausalModelEnv(world_model, action_spec=train_env.action_spec, reward_type=cfg.planner.reward, device=device)
+    model_env = CausalModelEnv(world_model, action_spec=train_env.action_spec, goal_nodes=goal_nodes,
+                               reward_type=cfg.planner.reward, device=device)
     if cfg.planner.kind == "beam":
         planner = BeamSearchPlanner(model_env, cfg.planner.horizon, cfg.planner.beam_width, gamma=cfg.planner.gamma)
     elif cfg.planner.kind == "cem":
