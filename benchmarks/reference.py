@@ -20,8 +20,8 @@ class LoopGRUWorldModel(nn.Module):
     def __init__(self, fast: CausalWorldModel):
         super().__init__()
         layout = fast.layout
-        if not layout.all_categorical:
-            raise ValueError("the reference model covers categorical layouts only")
+        if not layout.all_categorical or layout.tied:
+            raise ValueError("the reference model covers categorical layouts without tied nodes only")
         self.layout, self.graph, h = layout, fast.graph, fast.hidden_size
         self.encoders = nn.ModuleList()
         for i, nd in enumerate(layout.sources):

@@ -26,11 +26,16 @@ State (9 categorical nodes, 46 dims for ``size=5``)
     layout, the world model and the planner are the same for one and two doors. The paper's state has
     110 dims without a description of its encoding; this is the smallest factored one-hot encoding of
     the objects the text names (agent position, key position / held, door positions and status).
+    The two door slots are *tied* in the layout (``NodeLayout(tied=...)``): instances of one node
+    type, sharing world-model parameters and discovered parent sets, which is what lets a model
+    that only saw one door in training predict the second one at test.
 
 Goal and reward
     Goal nodes ``door0_state``, ``door1_state``: every present door *open* (``desired_goal`` is their
     one-hot target, *absent* for a missing door). Reward 1 and ``terminated`` when reached; at most
-    ``max_steps`` (15) steps, then ``truncated``. Every episode is solvable within ``max_steps``:
+    ``max_steps`` (15) steps, then ``truncated``. On the training split the episode goes on after
+    the goal is reached (reward 1 only once), because one-door episodes that stop at the opening
+    never show an open door's next state (``end_on_success``). Every episode is solvable within ``max_steps``:
     layouts whose upper bound on the shortest plan (Manhattan walks with one turn each, pick-up,
     toggles) exceeds it are redrawn at reset.
 
@@ -44,7 +49,7 @@ checked against the minigrid-backed :meth:`step` in the tests)
     ``agent_x/agent_y' <- agent_x, agent_y, key_x, key_y, action`` (the key blocks moves);
     ``agent_dir' <- agent_dir, action``; ``key_x/key_y' <- agent_x, agent_y, agent_dir, key_x,
     key_y, action`` (pick-up of the key in front); ``door{d}_state' <- agent_x, agent_y,
-    agent_dir, key_x (held), door{d}_y, door{d}_state, action``; ``door{d}_y' <- door{d}_y``.
+    agent_dir, key_x, key_y (held), door{d}_y, door{d}_state, action``; ``door{d}_y' <- door{d}_y``.
 """
 from __future__ import annotations
 
@@ -76,6 +81,10 @@ class UnlockEnv(MiniGridEnv):
         split (str): ``"train"`` or ``"test"``.
         size (int): free cells per side of the room. Default 5.
         max_steps (int): episode length limit. Default 15.
+        end_on_success (bool, optional): whether reaching the goal ends the episode
+            (``terminated``). Default: on the test split only; training episodes go on to
+            ``max_steps`` (reward 1 once, ``info["is_success"]`` from then on), so the data shows
+            what an open door does next, which a model must know to open a second door at test.
         render_mode (str, optional): ``"rgb_array"``.
 
     Examples:
@@ -90,7 +99,7 @@ class UnlockEnv(MiniGridEnv):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
 
     def __init__(self, setting: str = "I", split: str = "train", size: int = 5, max_steps: int = 15,
-                 render_mode: str | None = None):
+                 end_on_success: bool | None = None, render_mode: str | None = None):
         if setting not in SETTINGS:
             raise ValueError(f"Unknown setting {setting!r} for Unlock; expected one of {SETTINGS}.")
         if split not in SPLITS:
@@ -102,6 +111,7 @@ class UnlockEnv(MiniGridEnv):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"Unknown render_mode {render_mode!r}; expected one of {self.metadata['render_modes']}.")
         self.setting, self.split, self.size = setting, split, int(size)
+        self.end_on_success = (split == "test") if end_on_success is None else bool(end_on_success)
         self.num_doors = 2 if (setting == "C" and split == "test") else 1
         super().__init__(
             mission_space=MissionSpace(mission_func=lambda: "open the door"),
@@ -113,6 +123,9 @@ class UnlockEnv(MiniGridEnv):
             [Node("agent_x", n), Node("agent_y", n), Node("agent_dir", 4), Node("key_x", n + 1), Node("key_y", n + 1),
              Node("door0_y", n + 1), Node("door0_state", 4), Node("door1_y", n + 1), Node("door1_state", 4)],
             [Node("action", 6)],
+            # The two door slots are instances of one door type: shared world-model weights and
+            # mirrored discovered edges let a model trained with one door open two (setting C).
+            tied=[("door0_y", "door1_y"), ("door0_state", "door1_state")],
         )
         self.goal_nodes = ["door0_state", "door1_state"]
         self._sizes = np.array([nd.size for nd in self.node_layout.state])
@@ -139,7 +152,7 @@ class UnlockEnv(MiniGridEnv):
         a = np.asarray(actions, dtype=np.int64).reshape(-1)
         n = self.size
         ax, ay, d, kx, ky = s[:, 0], s[:, 1], s[:, 2], s[:, 3], s[:, 4]
-        held = kx == n
+        held = (kx == n) & (ky == n)  # both coordinates say "held" (the key_x / key_y nodes carry it together)
         out = s.copy()
         move = a < 4
         vec = _DIR_VEC[np.where(move, a, 0)]
@@ -250,6 +263,8 @@ class UnlockEnv(MiniGridEnv):
             face = int(np.flatnonzero((_DIR_VEC == (kx - ax, ky - ay)).all(1))[0])
             return _PICKUP if d == face else face
         closed = [r for r, door in zip(self._door_rows, self._doors) if not door.is_open]
+        if not closed:  # goal reached (training episodes go on): wait; pick-up with the key held does nothing
+            return _PICKUP
         r = min(closed, key=lambda r: abs(r - ay))
         if (ax, ay) != (n - 1, r):
             return toward((n - 1, r))
@@ -291,6 +306,7 @@ class UnlockEnv(MiniGridEnv):
         self.carrying = None
         self._gen_grid(self.width, self.height)
         self.step_count = 0
+        self._succeeded = False
         return self._obs(), {"is_success": False}
 
     def step(self, action):
@@ -317,6 +333,10 @@ class UnlockEnv(MiniGridEnv):
             elif action == _TOGGLE and cell is not None:
                 cell.toggle(self, fwd)
         success = self._success()
-        truncated = (not success) and self.step_count >= self.max_steps
-        return self._obs(), float(success), success, truncated, {"is_success": success}
+        reward = float(success and not self._succeeded)  # once, when the goal is first reached
+        self._succeeded |= success
+        if self.end_on_success:
+            truncated = (not success) and self.step_count >= self.max_steps
+            return self._obs(), reward, success, truncated, {"is_success": success}
+        return self._obs(), reward, False, self.step_count >= self.max_steps, {"is_success": self._succeeded}
 

@@ -47,9 +47,9 @@ def test_true_graph_matches_the_rules():
         "key_x": {"agent_x", "agent_y", "agent_dir", "key_x", "key_y", "action"},
         "key_y": {"agent_x", "agent_y", "agent_dir", "key_x", "key_y", "action"},
         "door0_y": {"door0_y"},
-        "door0_state": {"agent_x", "agent_y", "agent_dir", "key_x", "door0_y", "door0_state", "action"},
+        "door0_state": {"agent_x", "agent_y", "agent_dir", "key_x", "key_y", "door0_y", "door0_state", "action"},
         "door1_y": {"door1_y"},
-        "door1_state": {"agent_x", "agent_y", "agent_dir", "key_x", "door1_y", "door1_state", "action"},
+        "door1_state": {"agent_x", "agent_y", "agent_dir", "key_x", "key_y", "door1_y", "door1_state", "action"},
     }
     adj = env.true_graph.adjacency.numpy()
     for j, target in enumerate(env.node_layout.state_names):
@@ -85,7 +85,7 @@ def test_interventions_on_non_parents_never_change_a_child():
 
 def test_expert_solves_every_episode_within_the_limit():
     for setting, split in (("I", "train"), ("S", "train"), ("S", "test"), ("C", "train"), ("C", "test")):
-        env = gym.make(f"grader/Unlock-{setting}-{split}-v0").unwrapped
+        env = gym.make(f"grader/Unlock-{setting}-{split}-v0", end_on_success=True).unwrapped
         for ep in range(100):
             env.reset(seed=ep)
             for _ in range(env.max_steps):
@@ -93,6 +93,18 @@ def test_expert_solves_every_episode_within_the_limit():
                 if term or trunc:
                     break
             assert term and reward == 1.0, (setting, split, ep)
+
+
+def test_training_episodes_go_on_after_success():
+    env = UnlockEnv(setting="I", split="train")
+    env.reset(seed=0)
+    rewards, successes = [], []
+    for _ in range(15):
+        _, r, term, trunc, info = env.step(env.expert_action() if not env._succeeded else 1)
+        assert not term
+        rewards.append(r), successes.append(info["is_success"])
+    assert trunc and sum(rewards) == 1.0 and successes[-1]
+    assert UnlockEnv(split="test").end_on_success and not env.end_on_success
 
 
 def layouts(setting, split, n=2000):
@@ -164,3 +176,32 @@ def test_bad_action():
         env.step(6)
     with pytest.raises(ValueError, match="Invalid action"):
         env.step(1.5)
+
+
+def test_discovery_on_one_door_data_gives_the_second_door_the_first_ones_parents():
+    import torch
+    from tensordict import TensorDict
+
+    from torchrl_grader import discover
+
+    env = UnlockEnv(setting="C", split="train")
+    rng = np.random.default_rng(0)
+    obs, act, nxt = [], [], []
+    for ep in range(300):
+        o, _ = env.reset(seed=ep)
+        for _ in range(15):
+            a = env.expert_action() if rng.random() < 0.5 else int(rng.integers(6))
+            o2, _, term, trunc, _ = env.step(a)
+            obs.append(o["observation"]), act.append(np.eye(6)[a]), nxt.append(o2["observation"])
+            o = o2
+            if term or trunc:
+                break
+    data = TensorDict({"observation": torch.as_tensor(np.array(obs)), "action": torch.as_tensor(np.array(act)).float(),
+                       ("next", "observation"): torch.as_tensor(np.array(nxt))}, [len(obs)])
+    graph = discover(data, env.node_layout)
+    edges = set(graph.edges())
+    door0 = {s for s, t in edges if t == "door0_state"}
+    door1 = {s for s, t in edges if t == "door1_state"}
+    assert {"action", "door0_state", "key_x"} <= door0  # toggling needs the key: found from one-door data
+    assert door1 == {s.replace("door0", "door1") for s in door0}  # inherited, with door0 -> door1
+    assert door0 <= {s for s, t in env.true_graph.edges() if t == "door0_state"}

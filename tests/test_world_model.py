@@ -1,3 +1,4 @@
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
@@ -194,3 +195,48 @@ def test_loss_keys_and_no_input_mutation(chem):
     assert (data == snapshot).all()
     with pytest.raises(TypeError, match="expects a CausalWorldModel"):
         CausalWorldModelLoss(torch.nn.Linear(2, 2))
+
+
+def test_tied_nodes_share_parameters_and_mirror_predictions():
+    """Unlock's two door slots are tied: with the second door in the same state as the first,
+    both doors' predictions are identical, and the model has one parameter slot for both."""
+    env = grader_envs.UnlockEnv(setting="C", split="test")
+    layout = env.node_layout
+    untied = NodeLayout(layout.state, layout.action)
+    model = CausalWorldModel(layout, env.true_graph.clone(), hidden_size=16)
+    plain = CausalWorldModel(untied, CausalGraph(untied, env.true_graph.adjacency.clone()), hidden_size=16)
+    assert model.weight_ih.shape[0] == 7 and plain.weight_ih.shape[0] == 9
+    assert model.cat_embedding.shape[0] == plain.cat_embedding.shape[0] - 10  # door1_y (6) + door1_state (4)
+    rng = np.random.default_rng(0)
+    codes = []
+    for ep in range(64):
+        env.reset(seed=ep)
+        for _ in range(int(rng.integers(0, 10))):
+            env.step(env.expert_action())
+        c = env._codes()
+        c[7], c[8] = c[5], c[6]  # second door mirrors the first
+        codes.append(c)
+    codes = torch.as_tensor(np.array(codes))
+    obs = torch.cat([torch.nn.functional.one_hot(codes[:, i], nd.size) for i, nd in enumerate(layout.state)], -1).float()
+    act = torch.nn.functional.one_hot(torch.randint(6, (64,)), 6).float()
+    for grad in (True, False):
+        with torch.set_grad_enabled(grad):
+            out = model.forward_params(obs, act)
+        torch.testing.assert_close(out[:, 8], out[:, 6], atol=1e-6, rtol=0)  # door1_state == door0_state
+        torch.testing.assert_close(out[:, 7], out[:, 5], atol=1e-6, rtol=0)
+
+
+def test_tied_graph_and_layout_errors():
+    a, b, x = Node("d0", 3), Node("d1", 3), Node("x", 2)
+    with pytest.raises(ValueError, match="not state nodes"):
+        NodeLayout([a, b], [x], tied=[("d0", "zz")])
+    with pytest.raises(ValueError, match="share kind and size"):
+        NodeLayout([a, Node("d1", 4)], [x], tied=[("d0", "d1")])
+    with pytest.raises(ValueError, match="overlap"):
+        NodeLayout([a, b, Node("d2", 3)], [x], tied=[("d0", "d1"), ("d1", "d2")])
+    with pytest.raises(ValueError, match="at least two"):
+        NodeLayout([a, b], [x], tied=[("d0",)])
+    layout = NodeLayout([Node("y0", 2), Node("s0", 2), Node("y1", 2), Node("s1", 2)], [x], tied=[("y0", "y1"), ("s0", "s1")])
+    g = CausalGraph.from_edges(layout, [("y0", "s0"), ("s0", "s0"), ("x", "s0"), ("y1", "s0")]).tied()
+    assert set(g.edges()) == {("y0", "s0"), ("s0", "s0"), ("x", "s0"), ("y1", "s0"), ("y1", "s1"), ("s1", "s1"), ("x", "s1")}
+    assert NodeLayout.from_dict(layout.to_dict()) == layout

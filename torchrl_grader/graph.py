@@ -70,6 +70,14 @@ class NodeLayout:
         state (sequence of Node): the ``M`` state nodes, in the order of the flat observation.
         action (sequence of Node): the ``N`` action nodes, in the order of the flat action.
 
+    Keyword Args:
+        tied (sequence of sequences of str): groups of state nodes that are *instances of one node
+            type* (e.g. ``[("door0_y", "door1_y"), ("door0_state", "door1_state")]``: the k-th member
+            of every group belongs to object k). Tied nodes share their encoder, GRU and decoder in
+            :class:`~torchrl_grader.CausalWorldModel`, and :func:`~torchrl_grader.discover` gives
+            every instance the union of the instances' parent sets (:meth:`CausalGraph.tied`). This
+            is how a model trained with one object handles two at test time (composition).
+
     Examples:
         >>> layout = NodeLayout([Node("a", 3), Node("b", 3)], [Node("act", 6)])
         >>> layout.num_state, layout.num_action, layout.state_dim, layout.action_dim
@@ -78,7 +86,7 @@ class NodeLayout:
         ['a', 'b', 'act']
     """
 
-    def __init__(self, state: Sequence[Node], action: Sequence[Node]):
+    def __init__(self, state: Sequence[Node], action: Sequence[Node], *, tied: Sequence[Sequence[str]] = ()):
         state, action = tuple(state), tuple(action)
         if not state:
             raise ValueError("A NodeLayout needs at least one state node.")
@@ -91,6 +99,21 @@ class NodeLayout:
             raise ValueError(f"Node names must be unique within a layout; repeated: {dupes}.")
         self.state = state
         self.action = action
+        self.tied = tuple(tuple(g) for g in tied)
+        by_name = {n.name: n for n in state}
+        seen: set[str] = set()
+        for group in self.tied:
+            if len(group) < 2:
+                raise ValueError(f"A tied group needs at least two state nodes, got {group}.")
+            unknown = [g for g in group if g not in by_name]
+            if unknown:
+                raise ValueError(f"Tied nodes {unknown} are not state nodes of the layout.")
+            if seen & set(group):
+                raise ValueError(f"Tied groups overlap: {sorted(seen & set(group))}.")
+            seen |= set(group)
+            kinds = {(by_name[g].kind, by_name[g].size) for g in group}
+            if len(kinds) > 1:
+                raise ValueError(f"Tied nodes must share kind and size; {group} have {sorted(kinds)}.")
 
     # sizes -----------------------------------------------------------------------------------
     @property
@@ -146,6 +169,17 @@ class NodeLayout:
         except ValueError:
             raise KeyError(f"No node named {name!r}; nodes are {self.source_names}.") from None
 
+    def canonical_index(self) -> list[int]:
+        """For every source, the source index of the first member of its tied group (its own index
+        if untied): tied sources share parameters, and parents are ordered by this key."""
+        names = self.source_names
+        out = list(range(len(names)))
+        for group in self.tied:
+            first = names.index(group[0])
+            for g in group:
+                out[names.index(g)] = first
+        return out
+
     # data helpers ------------------------------------------------------------------------------
     def check_widths(self, observation: torch.Tensor, action: torch.Tensor | None = None,
                      next_observation: torch.Tensor | None = None) -> None:
@@ -164,17 +198,21 @@ class NodeLayout:
                 )
 
     def to_dict(self) -> dict:
-        return {"state": [n.to_dict() for n in self.state], "action": [n.to_dict() for n in self.action]}
+        d = {"state": [n.to_dict() for n in self.state], "action": [n.to_dict() for n in self.action]}
+        if self.tied:
+            d["tied"] = [list(g) for g in self.tied]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "NodeLayout":
-        return cls([Node(**n) for n in d["state"]], [Node(**n) for n in d["action"]])
+        return cls([Node(**n) for n in d["state"]], [Node(**n) for n in d["action"]], tied=d.get("tied", ()))
 
     def __eq__(self, other: object) -> bool:
-        return isinstance(other, NodeLayout) and self.state == other.state and self.action == other.action
+        return (isinstance(other, NodeLayout) and self.state == other.state and self.action == other.action
+                and self.tied == other.tied)
 
     def __hash__(self) -> int:
-        return hash((self.state, self.action))
+        return hash((self.state, self.action, self.tied))
 
     def __repr__(self) -> str:
         def fmt(nodes):
@@ -259,6 +297,41 @@ class CausalGraph:
         self.adjacency.copy_(self._check(adjacency))
         self.version += 1
         return self
+
+    def tied(self) -> "CausalGraph":
+        """A new graph where every instance of a tied node type (``layout.tied``) has the union of
+        the instances' parent sets, mapped to itself: an edge ``s -> t_k`` becomes ``s -> t_j`` for
+        every instance ``j`` when ``s`` is untied, and ``s_j -> t_j`` when ``s`` is the same
+        instance's member of another tied group (or ``t_k`` itself). Edges between different
+        instances are kept as they are. Without tied groups, a copy.
+
+        Examples:
+            >>> layout = NodeLayout([Node("x", 2), Node("d0", 2), Node("d1", 2)], [Node("u", 2)],
+            ...                     tied=[("d0", "d1")])
+            >>> g = CausalGraph.from_edges(layout, [("x", "d0"), ("d0", "d0"), ("u", "d0")]).tied()
+            >>> sorted(e for e in g.edges() if e[1] == "d1")
+            [('d1', 'd1'), ('u', 'd1'), ('x', 'd1')]
+        """
+        adj = self.adjacency.clone()
+        names = self.layout.source_names
+        member = {}
+        for gi, group in enumerate(self.layout.tied):
+            for k, name in enumerate(group):
+                member[name] = (gi, k)
+        groups = self.layout.tied
+        for t_name, (gt, kt) in member.items():
+            t = names.index(t_name)
+            for s in torch.nonzero(self.adjacency[:, t]).flatten().tolist():
+                if names[s] in member:
+                    gs, ks = member[names[s]]
+                    if ks != kt:
+                        continue
+                    for j in range(min(len(groups[gs]), len(groups[gt]))):
+                        adj[names.index(groups[gs][j]), names.index(groups[gt][j])] = True
+                else:
+                    for j in range(len(groups[gt])):
+                        adj[s, names.index(groups[gt][j])] = True
+        return CausalGraph(self.layout, adj)
 
     def clone(self) -> "CausalGraph":
         return CausalGraph(self.layout, self.adjacency.clone())

@@ -68,7 +68,8 @@ def discover(
 
     An edge ``source -> target`` is kept when the test rejects independence at level ``eta``
     (p-value ``< eta``). The estimate uses only ``data``: calling it again on a newer window of
-    transitions can remove edges as well as add them.
+    transitions can remove edges as well as add them. With tied node groups in the layout, the
+    result is :meth:`CausalGraph.tied`.
 
     Args:
         data (TensorDictBase): transitions with flat ``"observation"``, ``"action"`` and
@@ -105,4 +106,7 @@ def discover(
     pvalues = independence_pvalues(
         data, layout, test=test, statistic=statistic, correction=correction, min_samples=min_samples
     )
-    return CausalGraph(layout, pvalues < eta)
+    graph = CausalGraph(layout, pvalues < eta)
+    # Instances of a tied node type share their mechanism: each gets the union of their parent
+    # sets (an object absent from the data, e.g. a second door, inherits the first one's).
+    return graph.tied() if layout.tied else graph

@@ -102,12 +102,22 @@ class CausalWorldModel(TensorDictModuleBase):
         self._src_cat = [i for i, nd in enumerate(sources) if nd.is_categorical]
         self._src_cont = [i for i, nd in enumerate(sources) if not nd.is_categorical]
         self._dc = max([sources[i].size for i in self._src_cont], default=1)
+        # Tied sources (instances of one node type, ``layout.tied``) share their parameters: every
+        # source maps to its canonical (first) instance, every target to a parameter slot.
+        canon = layout.canonical_index()
+        self._canon = canon
         # Every value of every categorical source gets one row of a global value table.
         offsets, v = torch.zeros(s, dtype=torch.long), 0
         for i in self._src_cat:
+            if canon[i] != i:
+                offsets[i] = offsets[canon[i]]
+                continue
             offsets[i] = v
             v += sources[i].size
         self._num_values = v
+        slots = sorted({canon[j] for j in range(m)})
+        param_of = torch.tensor([slots.index(canon[j]) for j in range(m)], dtype=torch.long)
+        n_cont = len({canon[i] for i in self._src_cont})
 
         bound = 1.0 / math.sqrt(h)
 
@@ -117,24 +127,28 @@ class CausalWorldModel(TensorDictModuleBase):
         # Encoders: a categorical source's encoder is an embedding table (a Linear layer on a one-hot
         # input, one row per value); a continuous source's is Linear(d, H). Both followed by tanh.
         self.cat_embedding = nn.Parameter(torch.randn(max(v, 1), h) * 0.5)
-        self.cont_weight = uniform(len(self._src_cont), h, self._dc)
-        self.cont_bias = uniform(len(self._src_cont), h)
-        # One GRU per target (PyTorch's gate order: reset, update, new).
-        self.weight_ih = uniform(m, 3 * h, h)
-        self.weight_hh = uniform(m, 3 * h, h)
-        self.bias_ih = uniform(m, 3 * h)
-        self.bias_hh = uniform(m, 3 * h)
+        self.cont_weight = uniform(n_cont, h, self._dc)
+        self.cont_bias = uniform(n_cont, h)
+        # One GRU per target (per tied group of targets; PyTorch's gate order: reset, update, new).
+        t = len(slots)
+        self.weight_ih = uniform(t, 3 * h, h)
+        self.weight_hh = uniform(t, 3 * h, h)
+        self.bias_ih = uniform(t, 3 * h)
+        self.bias_hh = uniform(t, 3 * h)
         # One decoder per target.
         self._out_sizes = [nd.size if nd.is_categorical else 2 * nd.size for nd in layout.state]
         self._o = max(self._out_sizes)
-        self.dec_weight = uniform(m, self._o, h)
-        self.dec_bias = uniform(m, self._o)
+        self.dec_weight = uniform(t, self._o, h)
+        self.dec_bias = uniform(t, self._o)
 
         # Static index bookkeeping.
         self.register_buffer("_value_offset", offsets, persistent=False)
         pos = torch.zeros(s, dtype=torch.long)
-        pos[self._src_cont] = torch.arange(len(self._src_cont))
+        cont_slots = sorted({canon[i] for i in self._src_cont})
+        for i in self._src_cont:
+            pos[i] = cont_slots.index(canon[i])
         self.register_buffer("_cont_pos", pos, persistent=False)
+        self.register_buffer("_param_of", param_of, persistent=False)
         is_cat = torch.zeros(s, dtype=torch.bool)
         is_cat[self._src_cat] = True
         self.register_buffer("_src_is_cat", is_cat, persistent=False)
@@ -187,7 +201,7 @@ class CausalWorldModel(TensorDictModuleBase):
         sizes = torch.tensor([nd.size for nd in self.layout.sources])
         lookup, prefix = [], {}
         for j in range(m):
-            srcs = ([j] if own[j] else []) + torch.nonzero(others[:, j]).flatten().tolist()
+            srcs = ([j] if own[j] else []) + self._parents(others, j)
             combos = int(torch.prod(sizes[srcs])) if srcs else 1
             if bool(self._src_is_cat[srcs].all()) and combos <= self.lookup_limit:
                 lookup.append(j)
@@ -218,6 +232,11 @@ class CausalWorldModel(TensorDictModuleBase):
         self._structure_cache = (key, out)
         return out
 
+    def _parents(self, others: torch.Tensor, j: int) -> list[int]:
+        """Parents of target ``j`` other than itself, in GRU input order: by canonical source index
+        (so tied instances read their parents in the same roles), then by index."""
+        return sorted(torch.nonzero(others[:, j]).flatten().tolist(), key=lambda i: (self._canon[i], i))
+
     def _plan(self, targets: list[int], own, others, device, skip: dict | None = None):
         """Recursion plan of ``targets``; ``skip[j]`` leading parents of ``j`` are already folded
         into its starting hidden state (prefix tables)."""
@@ -229,7 +248,7 @@ class CausalWorldModel(TensorDictModuleBase):
         perm = torch.sort(counts, descending=True, stable=True).indices
         order = t[perm]
         counts = counts[perm]
-        parents = [torch.nonzero(others[:, j]).flatten()[skip.get(j, 0):] for j in order.tolist()]
+        parents = [torch.tensor(self._parents(others, j), dtype=torch.long)[skip.get(j, 0):] for j in order.tolist()]
         steps = []
         for step in range(int(counts.max()) if len(counts) else 0):
             active = int((counts > step).sum())
@@ -262,6 +281,7 @@ class CausalWorldModel(TensorDictModuleBase):
         device = self.weight_ih.device
 
         def hidden_table(j, srcs):
+            pj = int(self._param_of[j])
             off = self._value_offset
             if own[j]:
                 h = emb[off[j]:off[j] + sizes[j]]  # [K_own, H]
@@ -271,8 +291,8 @@ class CausalWorldModel(TensorDictModuleBase):
                 parents = srcs
             for p in parents:
                 values = emb[off[p]:off[p] + sizes[p]]  # [K_p, H]
-                gi = values @ self.weight_ih[j].T + self.bias_ih[j]
-                gh = h @ self.weight_hh[j].T + self.bias_hh[j]
+                gi = values @ self.weight_ih[pj].T + self.bias_ih[pj]
+                gh = h @ self.weight_hh[pj].T + self.bias_hh[pj]
                 h = _gru_cell(gi[None], gh[:, None], h[:, None]).reshape(-1, self.hidden_size)
             return h
 
@@ -293,8 +313,9 @@ class CausalWorldModel(TensorDictModuleBase):
 
         full = []
         for j in lookup:
-            srcs = ([j] if own[j] else []) + torch.nonzero(others[:, j]).flatten().tolist()
-            full.append((srcs, hidden_table(j, srcs) @ self.dec_weight[j].T + self.dec_bias[j]))
+            srcs = ([j] if own[j] else []) + self._parents(others, j)
+            pj = int(self._param_of[j])
+            full.append((srcs, hidden_table(j, srcs) @ self.dec_weight[pj].T + self.dec_bias[pj]))
         out = {
             "lookup": stack(full),
             "prefix": stack([(srcs, hidden_table(j, srcs)) for j, (srcs, _) in prefix.items()]),
@@ -420,15 +441,16 @@ class CausalWorldModel(TensorDictModuleBase):
             if cached is not None and cached[0] == key:
                 return cached[1]
         h, k, nv = self.hidden_size, len(order), self._num_values
-        w_hh_rz, w_hh_n = self.weight_hh.index_select(0, order).transpose(1, 2).split([2 * h, h], -1)
-        b_hh_rz, b_hh_n = self.bias_hh.index_select(0, order).split([2 * h, h], -1)
-        w_ih = self.weight_ih.index_select(0, order)
+        slot = self._param_of.index_select(0, order)  # parameter slot of each target
+        w_hh_rz, w_hh_n = self.weight_hh.index_select(0, slot).transpose(1, 2).split([2 * h, h], -1)
+        b_hh_rz, b_hh_n = self.bias_hh.index_select(0, slot).split([2 * h, h], -1)
+        w_ih = self.weight_ih.index_select(0, slot)
         # Input-gate bias with the recurrent r/z bias folded in: r, z = sigmoid(gi_rz + W_hrz h).
-        b_in = self.bias_ih.index_select(0, order) + nn.functional.pad(b_hh_rz, (0, h))
+        b_in = self.bias_ih.index_select(0, slot) + nn.functional.pad(b_hh_rz, (0, h))
         out = {
             "w_ih": w_ih, "w_hh_rz": w_hh_rz, "w_hh_n": w_hh_n, "b_hh_n": b_hh_n[:, None, :], "b_in": b_in,
-            "dec_bias": self.dec_bias.index_select(0, order)[:, None, :],
-            "dec_weight": self.dec_weight.index_select(0, order).transpose(1, 2),
+            "dec_bias": self.dec_bias.index_select(0, slot)[:, None, :],
+            "dec_weight": self.dec_weight.index_select(0, slot).transpose(1, 2),
             # Input-gate term of every (target, categorical value): [k * V, 3H], gathered per sample.
             "gi_table": torch.baddbmm(b_in[:, None, :], emb.expand(k, -1, -1), w_ih.transpose(1, 2)).view(k * nv, 3 * h)
             if need_gi_table and nv else None,
