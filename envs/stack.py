@@ -31,7 +31,8 @@ Reward and episode
     ``success_reward`` (1) and ``terminated`` when the tower equals the goal (every slot, empty ones
     included); ``-stack_penalty`` (0.1) for every object stacked. Stop ends the episode as
     ``truncated`` (in this project ``terminated`` means the goal was reached), as does the step limit
-    ``max_steps`` (5). The tower starts empty.
+    ``max_steps`` (5); on the training split stop only leaves the tower unchanged (``end_on_stop``).
+    The tower starts empty.
 
 Goals (``setting`` x ``split``)
     A goal is a tower of ``k`` objects. ``I``: ``k`` uniform in 1..5, colours and shapes uniform and
@@ -72,6 +73,11 @@ class StackEnv(gym.Env):
         success_reward (float): reward when the goal is reached. Default 1.0.
         stack_penalty (float): penalty per object stacked. Default 0.1.
         goal_seed (int): seed of the ``S`` setting's shape -> colour pairing. Default 0.
+        end_on_stop (bool, optional): whether the stop action ends the episode. Default: on the
+            test split only. In training, stop leaves the tower unchanged and the episode goes on:
+            uniform exploration picks stop half of the time (it is one of the two values of the
+            ``stop`` node), and ending episodes there would leave the model about two transitions
+            per episode.
         render_mode (str, optional): ``"rgb_array"``.
 
     Examples:
@@ -99,6 +105,7 @@ class StackEnv(gym.Env):
         success_reward: float = 1.0,
         stack_penalty: float = 0.1,
         goal_seed: int = 0,
+        end_on_stop: bool | None = None,
         render_mode: str | None = None,
     ):
         if setting not in SETTINGS:
@@ -123,6 +130,7 @@ class StackEnv(gym.Env):
         self.max_steps = int(max_steps)
         self.success_reward, self.stack_penalty = float(success_reward), float(stack_penalty)
         self.goal_seed = goal_seed
+        self.end_on_stop = (split == "test") if end_on_stop is None else bool(end_on_stop)
         self.render_mode = render_mode
         # The S setting's training pairing: shape s always has colour pairing[s].
         self.pairing = np.random.default_rng(goal_seed).permutation(c)
@@ -253,7 +261,7 @@ class StackEnv(gym.Env):
         stacked = bool((self._state != before).any())
         success = bool(np.array_equal(self._state, self._goal))
         reward = (self.success_reward if success else 0.0) - (self.stack_penalty if stacked else 0.0)
-        stopped = bool(action[2] == 1)
+        stopped = bool(action[2] == 1) and self.end_on_stop
         truncated = (not success) and (stopped or self._steps >= self.max_steps)
         return self._obs(), float(reward), success, truncated, {"is_success": success}
 

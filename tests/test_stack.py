@@ -31,10 +31,16 @@ def test_dynamics_stack_stop_full_and_reward():
     assert env.tower() == [(1, 2)] and r == pytest.approx(-0.1) and not term and not trunc
     _, r, term, trunc, info = env.step([3, 4, 0])
     assert env.tower() == [(1, 2), (3, 4)] and term and info["is_success"] and r == pytest.approx(0.9)
-    # stop: tower unchanged, no penalty, episode ends as truncated (terminated means success)
+    # stop: tower unchanged, no penalty, episode ends as truncated (terminated means success) on the
+    # test split; in training it only leaves the tower unchanged
+    env = StackEnv(split="test")
     env.reset(seed=1)
     _, r, term, trunc, _ = env.step([0, 0, 1])
     assert env.tower() == [] and r == 0.0 and trunc and not term
+    env = StackEnv(split="train")
+    env.reset(seed=1)
+    _, r, term, trunc, _ = env.step([0, 0, 1])
+    assert env.tower() == [] and r == 0.0 and not trunc and not term
     # a full tower does not change
     full = env.empty_state()
     full[0::2], full[1::2] = 0, 1
