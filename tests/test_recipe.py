@@ -88,3 +88,13 @@ def test_graph_modes_full_true_offline_random(tmp_path):
             assert out["shd"] == 0
         if mode == "offline":
             assert out["graph_edges"] < 30
+
+
+@pytest.mark.parametrize("experiment,setting", [("stack", "S"), ("unlock", "C")])
+def test_tiny_runs_on_stack_and_unlock(tmp_path, experiment, setting):
+    summary = load_recipe().train(config([f"+experiment={experiment}", f"env.setting={setting}", *TINY,
+                                          "planner.horizon=3", "logger.wandb=false", f"run_dir={tmp_path}"]))
+    assert summary["env"] == f"{experiment.capitalize()}-{setting}"
+    assert 0.0 <= summary["success_rate"] <= 1.0 and summary["env_steps"] >= 8
+    assert json.loads((tmp_path / "true_graph.json").read_text())  # the env's derived graph
+    assert (tmp_path / "graph.png").stat().st_size > 0
