@@ -255,7 +255,59 @@ def test_beam_search_counter_env_and_errors(kind):
     action = planner(TensorDict({"observation": torch.zeros(2, 1)}, [2]))["action"]
     first = action.float().argmax(-1) if kind == "onehot" else action.squeeze(-1)
     assert (first == 2).all()
-    with pytest.raises(ValueError, match="needs a OneHot or Categorical action spec"):
+    with pytest.raises(ValueError, match="needs a OneHot, Categorical or MultiOneHot action spec"):
         BeamSearchPlanner(CounterEnv("bounded"), 2, 4)
     with pytest.raises(ValueError, match="must be >= 1"):
         BeamSearchPlanner(CounterEnv(kind), 2, 0)
+
+
+def test_beam_search_on_multi_one_hot_stack_with_exact_model():
+    """Stack's action is MultiOneHot(5, 5, 2): beam search enumerates the 50 joint actions. With the
+    exact dynamics as the model it builds 5-object towers, where random shooting (500 x 5) often
+    commits to a half-right object (exact-model ceiling ~0.64, see README)."""
+    from torchrl.data import MultiOneHot
+
+    from torchrl_grader.modules import BeamSearchPlanner
+
+    env = grader_envs.StackEnv(setting="I", split="test")
+
+    class ExactStack(EnvBase):
+        def __init__(self):
+            super().__init__(batch_size=torch.Size([]))
+            self._batch_locked = False
+            self.observation_spec = Composite(observation=Unbounded(10))
+            self.action_spec = MultiOneHot([5, 5, 2])
+            self.reward_spec = Unbounded(1)
+
+        def _reset(self, td):
+            return td.clone()
+
+        def _step(self, td):
+            s = td["observation"].long().reshape(-1, 10).numpy()
+            a = td["action"].long().reshape(-1, 12)
+            codes = torch.stack([a[:, :5].argmax(-1), a[:, 5:10].argmax(-1), a[:, 10:].argmax(-1)], -1).numpy()
+            nxt = torch.as_tensor(env.batch_transition(s, codes)).reshape(td["observation"].shape)
+            match = (nxt == td["goal"]).float().mean(-1, keepdim=True)
+            done = match == 1
+            return TensorDict({"observation": nxt.float(), "goal": td["goal"], "reward": match - 1, "done": done,
+                               "terminated": done.clone()}, td.batch_size)
+
+        def _set_seed(self, seed):
+            return None
+
+    model = ExactStack()
+    planner = BeamSearchPlanner(model, planning_horizon=5, beam_width=8, dedupe_key=None)
+    wins = 0
+    for ep in range(10):
+        env.reset(seed=ep)
+        while True:
+            td = TensorDict({"observation": torch.as_tensor(env._state).float(), "goal": torch.as_tensor(env._goal).float()}, [])
+            a = planner(td)["action"].long()
+            codes = [int(a[:5].argmax()), int(a[5:10].argmax()), int(a[10:].argmax())]
+            _, _, term, trunc, _ = env.step(codes)
+            if term or trunc:
+                break
+        wins += term
+    assert wins == 10
+    with pytest.raises(ValueError, match="max_joint_actions"):
+        BeamSearchPlanner(model, 2, 4, max_joint_actions=10)

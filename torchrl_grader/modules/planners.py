@@ -215,7 +215,8 @@ class CategoricalCEMPlanner(RandomShootingPlanner):
 
 
 class BeamSearchPlanner(CategoricalCEMPlanner):
-    """Beam search over imagined states for a single categorical action (``OneHot``/``Categorical``).
+    """Beam search over imagined states for categorical actions (``OneHot``, ``Categorical``, or
+    ``MultiOneHot`` with at most ``max_joint_actions`` joint values, all enumerated).
 
     At each of ``planning_horizon`` depths every kept state is expanded by *every* action in one
     batched ``env.step``; expansions are scored by their discounted return so far (rewards after a
@@ -238,6 +239,7 @@ class BeamSearchPlanner(CategoricalCEMPlanner):
     Keyword Args:
         dedupe_key (NestedKey or None): key of the next tensordict identifying a state (default
             ``"observation"``); ``None`` keeps duplicates.
+        max_joint_actions (int): largest ``MultiOneHot`` joint action space accepted. Default 4096.
         **kwargs: ``reward_key``, ``action_key``, ``gamma``, ``done_key``.
 
     Examples:
@@ -254,10 +256,35 @@ class BeamSearchPlanner(CategoricalCEMPlanner):
     """
 
     def __init__(self, env: EnvBase, planning_horizon: int, beam_width: int, *,
-                 dedupe_key: NestedKey | None = "observation", **kwargs):
-        super().__init__(env, planning_horizon, beam_width, optim_steps=1, top_k=1, **kwargs)
+                 dedupe_key: NestedKey | None = "observation", max_joint_actions: int = 4096, **kwargs):
+        RandomShootingPlanner.__init__(self, env, planning_horizon, beam_width, **kwargs)
+        spec = self.action_spec
+        if isinstance(spec, MultiOneHot):
+            self._nvec = [int(v) for v in spec.nvec]
+            self._n = int(torch.tensor(self._nvec).prod())
+            if self._n > max_joint_actions:
+                raise ValueError(
+                    f"BeamSearchPlanner enumerates every joint action; the MultiOneHot spec {self._nvec} has "
+                    f"{self._n} > max_joint_actions={max_joint_actions}."
+                )
+        elif isinstance(spec, (OneHot, Categorical)):
+            self._nvec = None
+            self._n = spec.space.n
+        else:
+            raise ValueError(
+                f"BeamSearchPlanner needs a OneHot, Categorical or MultiOneHot action spec, got {type(spec).__name__}."
+            )
         self.beam_width = beam_width
         self.dedupe_key = dedupe_key
+
+    def _encode(self, idx: torch.Tensor) -> torch.Tensor:
+        if self._nvec is None:
+            return super()._encode(idx)
+        blocks, rest = [], idx
+        for size in reversed(self._nvec):  # mixed radix, the last node is the least significant digit
+            blocks.append(torch.nn.functional.one_hot(rest % size, size))
+            rest = rest // size
+        return torch.cat(blocks[::-1], -1).to(self.action_spec.dtype)
 
     @staticmethod
     def _state_hash(x: torch.Tensor) -> torch.Tensor:

@@ -10,7 +10,12 @@ model:
   buffer_size: 4000
   epochs: 20
 planner:
-  kind: random_shooting   # the action has 3 nodes (MultiOneHot): CEM / beam search take one categorical node
+  # The paper's planner is random shooting with 500 candidates; with the *exact* Stack dynamics as
+  # its model it reaches only 0.64 success on Stack-I (it commits to half-right objects, which a
+  # tower cannot undo), so the preset uses beam search over the 50 joint actions instead.
+  # planner.kind=random_shooting restores the paper's.
+  kind: beam
+  beam_width: 32
   horizon: 5
   num_candidates: 500
   gamma: 0.99
