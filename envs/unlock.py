@@ -1,42 +1,42 @@
 """Unlock: pick up the key, open the door(s) (GRADER, Sec. 5.1 and Appendix "Environment Design").
 
 Never released by the authors; built here from the paper's description on ``minigrid``: a real
-:class:`minigrid.minigrid_env.MiniGridEnv` subclass whose grid, ``Key``/``Door``/``Wall`` objects,
-their rules (a key blocks the way and is picked up from the cell in front; a locked door opens when
-toggled by an agent carrying the key of its colour, an unlocked door toggles open/closed) and
-``rgb_array`` rendering are minigrid's. Only the action set differs: the paper's agent moves in four
-absolute directions instead of turning.
+:class:`minigrid.minigrid_env.MiniGridEnv` subclass whose grid, ``Key`` / ``Door`` / ``Wall``
+objects, their rules (a key blocks the way and can be carried; a locked door opens when toggled by an
+agent carrying the key of its colour, an unlocked door toggles open / closed) and ``rgb_array``
+rendering are minigrid's. The action set is the paper's, not minigrid's turn-based one: the agent
+moves in four absolute directions, picks up the key from a neighbouring cell and toggles a
+neighbouring door (the paper's state has no agent direction, so "in front" is "next to").
 
 Room
     ``size`` x ``size`` free cells (default 5) inside walls; the door(s) sit in the right wall, the
-    key and the agent in the room. Moving into the key, a wall or a door is blocked (the agent only
-    turns to face it).
+    key and the agent in the room. Moving into the key, a wall or a door is blocked.
 
 Action (one categorical node, 6 values)
-    ``0..3`` move right / down / left / up (minigrid's direction order; the agent faces the move's
-    direction even when blocked), ``4`` pick up the key in front, ``5`` toggle the door in front. The
-    paper's text lists these six operations; its configuration table says 8 (minigrid's own action
-    set has 7); this env follows the text.
+    ``0..3`` move right / down / left / up (minigrid's direction order), ``4`` pick up the key if it
+    is in a neighbouring cell, ``5`` toggle the door in the neighbouring wall cell. The paper's text
+    lists these six operations; its configuration table says 8 (minigrid's own action set has 7);
+    this env follows the text.
 
-State (9 categorical nodes, 46 dims for ``size=5``)
-    ``agent_x``, ``agent_y`` (``size``), ``agent_dir`` (4), ``key_x``, ``key_y`` (``size + 1``: the
-    last value means *held*), and for each of the two door slots ``door{d}_y`` (``size + 1``: the
-    last value means *absent*) and ``door{d}_state`` (4: locked, closed, open, absent). The second
-    door slot is always present in the layout and *absent* when the setting has one door, so the
-    layout, the world model and the planner are the same for one and two doors. The paper's state has
-    110 dims without a description of its encoding; this is the smallest factored one-hot encoding of
-    the objects the text names (agent position, key position / held, door positions and status).
-    The two door slots are *tied* in the layout (``NodeLayout(tied=...)``): instances of one node
-    type, sharing world-model parameters and discovered parent sets, which is what lets a model
-    that only saw one door in training predict the second one at test.
+State (8 categorical nodes, 42 dims for ``size=5``)
+    ``agent_x``, ``agent_y`` (``size``), ``key_x``, ``key_y`` (``size + 1``: the last value means
+    *held*), and for each of the two door slots ``door{d}_y`` (``size + 1``: the last value means
+    *absent*) and ``door{d}_state`` (4: locked, closed, open, absent). The second door slot is always
+    in the layout and *absent* when the setting has one door, so the layout, the world model and the
+    planner are the same for one and two doors. The paper's state has 110 dims without a description
+    of its encoding; this is the smallest factored one-hot encoding of what its text names (agent
+    position, key position, door status; plus the door rows, which vary between episodes). The two
+    door slots are *tied* in the layout (``NodeLayout(tied=...)``): instances of one node type,
+    sharing world-model parameters and discovered parent sets, which is what lets a model that only
+    saw one door in training predict the second one at test.
 
 Goal and reward
     Goal nodes ``door0_state``, ``door1_state``: every present door *open* (``desired_goal`` is their
     one-hot target, *absent* for a missing door). Reward 1 and ``terminated`` when reached; at most
     ``max_steps`` (15) steps, then ``truncated``. On the training split the episode goes on after
     the goal is reached (reward 1 only once), because one-door episodes that stop at the opening
-    never show an open door's next state (``end_on_success``). Every episode is solvable within ``max_steps``:
-    layouts whose upper bound on the shortest plan (Manhattan walks with one turn each, pick-up,
+    never show an open door's next state (``end_on_success``). Every episode is solvable within
+    ``max_steps``: layouts whose upper bound on the shortest plan (Manhattan walks, pick-up,
     toggles) exceeds it are redrawn at reset.
 
 Settings (``setting`` x ``split``)
@@ -47,9 +47,9 @@ Settings (``setting`` x ``split``)
 True graph (derived from :meth:`UnlockEnv.batch_transition` by interventions; the pure function is
 checked against the minigrid-backed :meth:`step` in the tests)
     ``agent_x/agent_y' <- agent_x, agent_y, key_x, key_y, action`` (the key blocks moves);
-    ``agent_dir' <- agent_dir, action``; ``key_x/key_y' <- agent_x, agent_y, agent_dir, key_x,
-    key_y, action`` (pick-up of the key in front); ``door{d}_state' <- agent_x, agent_y,
-    agent_dir, key_x, key_y (held), door{d}_y, door{d}_state, action``; ``door{d}_y' <- door{d}_y``.
+    ``key_x/key_y' <- agent_x, agent_y, key_x, key_y, action`` (pick-up next to the key);
+    ``door{d}_state' <- agent_x, agent_y, key_x, key_y (held), door{d}_y, door{d}_state, action``;
+    ``door{d}_y' <- door{d}_y``.
 """
 from __future__ import annotations
 
@@ -93,7 +93,7 @@ class UnlockEnv(MiniGridEnv):
         >>> env = gym.make("grader/Unlock-C-test-v0")
         >>> obs, info = env.reset(seed=0)
         >>> obs["observation"].shape, obs["desired_goal"].shape, env.unwrapped.num_doors
-        ((46,), (8,), 2)
+        ((42,), (8,), 2)
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
@@ -120,7 +120,7 @@ class UnlockEnv(MiniGridEnv):
         )
         n = self.size
         self.node_layout = NodeLayout(
-            [Node("agent_x", n), Node("agent_y", n), Node("agent_dir", 4), Node("key_x", n + 1), Node("key_y", n + 1),
+            [Node("agent_x", n), Node("agent_y", n), Node("key_x", n + 1), Node("key_y", n + 1),
              Node("door0_y", n + 1), Node("door0_state", 4), Node("door1_y", n + 1), Node("door1_state", 4)],
             [Node("action", 6)],
             # The two door slots are instances of one door type: shared world-model weights and
@@ -144,14 +144,14 @@ class UnlockEnv(MiniGridEnv):
 
     # pure dynamics on node codes -----------------------------------------------------------------
     def batch_transition(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        """Next node codes ``[B, 9]`` from codes ``[B, 9]`` and actions ``[B]``.
+        """Next node codes ``[B, 8]`` from codes ``[B, 8]`` and actions ``[B]``.
 
-        The same rules as :meth:`step` (minigrid's), on any combination of node values.
+        The same rules as :meth:`step` (minigrid's objects), on any combination of node values.
         """
         s = np.asarray(states, dtype=np.int64)
         a = np.asarray(actions, dtype=np.int64).reshape(-1)
         n = self.size
-        ax, ay, d, kx, ky = s[:, 0], s[:, 1], s[:, 2], s[:, 3], s[:, 4]
+        ax, ay, kx, ky = s[:, 0], s[:, 1], s[:, 2], s[:, 3]
         held = (kx == n) & (ky == n)  # both coordinates say "held" (the key_x / key_y nodes carry it together)
         out = s.copy()
         move = a < 4
@@ -160,22 +160,19 @@ class UnlockEnv(MiniGridEnv):
         free = (tx >= 0) & (tx < n) & (ty >= 0) & (ty < n) & ~((tx == kx) & (ty == ky))
         go = move & free
         out[:, 0], out[:, 1] = np.where(go, tx, ax), np.where(go, ty, ay)
-        out[:, 2] = np.where(move, a, d)
-        front = _DIR_VEC[d]
-        fx, fy = ax + front[:, 0], ay + front[:, 1]
-        pick = (a == _PICKUP) & ~held & (fx == kx) & (fy == ky)
-        out[:, 3], out[:, 4] = np.where(pick, n, kx), np.where(pick, n, ky)
+        pick = (a == _PICKUP) & ~held & (np.abs(ax - kx) + np.abs(ay - ky) == 1)
+        out[:, 2], out[:, 3] = np.where(pick, n, kx), np.where(pick, n, ky)
         toggle = a == _TOGGLE
         for door in range(2):
-            dy, st = s[:, 5 + 2 * door], s[:, 6 + 2 * door]
-            at = toggle & (st != ABSENT) & (dy < n) & (fx == n) & (fy == dy)
+            dy, st = s[:, 4 + 2 * door], s[:, 5 + 2 * door]
+            at = toggle & (st != ABSENT) & (dy < n) & (ax == n - 1) & (ay == dy)
             new = np.where(st == LOCKED, np.where(held, OPEN, LOCKED), np.where(st == OPEN, CLOSED, OPEN))
-            out[:, 6 + 2 * door] = np.where(at, new, st)
+            out[:, 5 + 2 * door] = np.where(at, new, st)
         return out
 
     def derive_true_graph(self, contexts: int = 6000, seed: int = 0) -> CausalGraph:
         """Transition graph of :meth:`batch_transition` by interventions: on random contexts (node
-        values drawn independently, half of them with the agent next to the key or at a door),
+        values drawn independently, half of them with the agent next to the key or to a door),
         ``source -> target`` is an edge iff changing the source to some other value changes the
         target's next value somewhere."""
         rng = np.random.default_rng(seed)
@@ -184,13 +181,12 @@ class UnlockEnv(MiniGridEnv):
         s = np.stack([rng.integers(0, nd.size, contexts) for nd in lay.state], 1)
         a = rng.integers(0, 6, contexts)
         half = contexts // 2
-        s[:half // 2, 0] = n - 1  # by the door wall
-        s[:half // 2, 2] = 0
-        s[:half // 2, 5] = s[:half // 2, 1]
-        s[:half // 2, 7] = s[:half // 2, 1]
-        d = _DIR_VEC[s[half // 2:half, 2]]
-        s[half // 2:half, 3] = np.clip(s[half // 2:half, 0] + d[:, 0], 0, n - 1)  # key in front
-        s[half // 2:half, 4] = np.clip(s[half // 2:half, 1] + d[:, 1], 0, n - 1)
+        s[:half // 2, 0] = n - 1  # by the door wall, in a door's row
+        s[:half // 2, 4] = s[:half // 2, 1]
+        s[:half // 2, 6] = s[:half // 2, 1]
+        d = _DIR_VEC[rng.integers(0, 4, half - half // 2)]
+        s[half // 2:half, 2] = np.clip(s[half // 2:half, 0] + d[:, 0], 0, n - 1)  # key next to the agent
+        s[half // 2:half, 3] = np.clip(s[half // 2:half, 1] + d[:, 1], 0, n - 1)
         base = self.batch_transition(s, a)
         adj = np.zeros((len(sizes), m), dtype=bool)
         for src in range(len(sizes)):
@@ -229,23 +225,23 @@ class UnlockEnv(MiniGridEnv):
         self.mission = "open the door" if self.num_doors == 1 else "open both doors"
 
     def _plan_bound(self, agent, key, rows) -> int:
-        """Upper bound on the shortest plan: walk to the nearest cell next to the key and face it,
-        pick up, then for each door (nearest row first) walk to the cell before it, face it, toggle."""
+        """Upper bound on the shortest plan: walk to the nearest cell next to the key, pick up, then
+        for each door (nearest row first) walk to the cell before it and toggle."""
         n, (kx, ky) = self.size, key
         around = [(x, y) for x, y in ((kx - 1, ky), (kx + 1, ky), (kx, ky - 1), (kx, ky + 1)) if 0 <= x < n and 0 <= y < n]
         p = min(around, key=lambda c: abs(agent[0] - c[0]) + abs(agent[1] - c[1]))
-        steps = abs(agent[0] - p[0]) + abs(agent[1] - p[1]) + 2
+        steps = abs(agent[0] - p[0]) + abs(agent[1] - p[1]) + 1
         for r in sorted(rows, key=lambda r: abs(r - p[1])):
-            steps += abs(p[0] - (n - 1)) + abs(p[1] - r) + 2
+            steps += abs(p[0] - (n - 1)) + abs(p[1] - r) + 1
             p = (n - 1, r)
         return steps
 
     def expert_action(self) -> int:
-        """The next action of a shortest-style scripted plan (walk to the key, face it, pick it up,
-        then each closed door: walk to the cell before it, face it, toggle). Used by the tests to
-        check that every episode is solvable, and as the expert for imitation baselines."""
+        """The next action of a scripted plan (walk next to the key, pick it up, then for each
+        closed door walk to the cell before it and toggle). Used by the tests to check that every
+        episode is solvable, and as the expert for imitation baselines."""
         n = self.size
-        ax, ay, d, kx, ky = (int(v) for v in self._codes()[:5])
+        ax, ay, kx, ky = (int(v) for v in self._codes()[:4])
 
         def toward(target, avoid=None):
             for a, (dx, dy) in enumerate(_DIR_VEC):
@@ -258,17 +254,12 @@ class UnlockEnv(MiniGridEnv):
         if kx != n:  # the key is on the floor
             around = [(x, y) for x, y in ((kx - 1, ky), (kx + 1, ky), (kx, ky - 1), (kx, ky + 1)) if 0 <= x < n and 0 <= y < n]
             p = min(around, key=lambda c: abs(ax - c[0]) + abs(ay - c[1]))
-            if (ax, ay) != p:
-                return toward(p, avoid=(kx, ky))
-            face = int(np.flatnonzero((_DIR_VEC == (kx - ax, ky - ay)).all(1))[0])
-            return _PICKUP if d == face else face
+            return _PICKUP if (ax, ay) == p else toward(p, avoid=(kx, ky))
         closed = [r for r, door in zip(self._door_rows, self._doors) if not door.is_open]
         if not closed:  # goal reached (training episodes go on): wait; pick-up with the key held does nothing
             return _PICKUP
         r = min(closed, key=lambda r: abs(r - ay))
-        if (ax, ay) != (n - 1, r):
-            return toward((n - 1, r))
-        return _TOGGLE if d == 0 else 0
+        return _TOGGLE if (ax, ay) == (n - 1, r) else toward((n - 1, r))
 
     def _codes(self) -> np.ndarray:
         n = self.size
@@ -277,7 +268,7 @@ class UnlockEnv(MiniGridEnv):
             kx = ky = n
         else:
             kx, ky = int(self._key.cur_pos[0]) - 1, int(self._key.cur_pos[1]) - 1
-        codes = [ax, ay, int(self.agent_dir), kx, ky]
+        codes = [ax, ay, kx, ky]
         for slot in range(2):
             if slot < len(self._doors):
                 door = self._doors[slot]
@@ -294,7 +285,7 @@ class UnlockEnv(MiniGridEnv):
     def _obs(self):
         codes = self._codes()
         state = self._onehot(codes, self._offsets, int(self._sizes.sum()))
-        achieved = self._onehot(codes[[6, 8]], np.array([0, 4]), 8)
+        achieved = self._onehot(codes[[5, 7]], np.array([0, 4]), 8)
         desired = np.array([OPEN, OPEN if self.num_doors == 2 else ABSENT])
         return {"observation": state, "achieved_goal": achieved, "desired_goal": self._onehot(desired, np.array([0, 4]), 8)}
 
@@ -316,22 +307,26 @@ class UnlockEnv(MiniGridEnv):
         action = int(a.reshape(-1)[0])
         self.step_count += 1
         n = self.size
+        ax, ay = int(self.agent_pos[0]), int(self.agent_pos[1])
         if action < 4:
-            self.agent_dir = action
+            self.agent_dir = action  # only drawn: the paper's state has no direction
             fwd = self.front_pos
             cell = self.grid.get(*fwd)
             inside = 1 <= fwd[0] <= n and 1 <= fwd[1] <= n
             if inside and (cell is None or cell.can_overlap()):
                 self.agent_pos = tuple(int(v) for v in fwd)
         else:
-            fwd = self.front_pos
-            cell = self.grid.get(*fwd)
-            if action == _PICKUP and cell is not None and cell.can_pickup() and self.carrying is None:
-                self.carrying = cell
-                cell.cur_pos = np.array([-1, -1])
-                self.grid.set(int(fwd[0]), int(fwd[1]), None)
-            elif action == _TOGGLE and cell is not None:
-                cell.toggle(self, fwd)
+            for dx, dy in _DIR_VEC:
+                pos = (ax + int(dx), ay + int(dy))
+                cell = self.grid.get(*pos)
+                if action == _PICKUP and cell is not None and cell.can_pickup() and self.carrying is None:
+                    self.carrying = cell
+                    cell.cur_pos = np.array([-1, -1])
+                    self.grid.set(pos[0], pos[1], None)
+                    break
+                if action == _TOGGLE and isinstance(cell, Door):
+                    cell.toggle(self, pos)
+                    break
         success = self._success()
         reward = float(success and not self._succeeded)  # once, when the goal is first reached
         self._succeeded |= success

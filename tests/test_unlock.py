@@ -17,7 +17,7 @@ def test_is_a_minigrid_env_with_its_objects():
     assert isinstance(env, MiniGridEnv)
     kinds = {type(env.grid.get(x, y)).__name__ for x in range(env.width) for y in range(env.height)}
     assert {"Wall", "Door", "Key"} <= kinds
-    assert env.node_layout.state_dim == 46 and env.node_layout.action_dim == 6
+    assert env.node_layout.state_dim == 42 and env.node_layout.action_dim == 6
 
 
 def test_minigrid_step_equals_pure_transition():
@@ -43,13 +43,12 @@ def test_true_graph_matches_the_rules():
     expected = {
         "agent_x": {"agent_x", "agent_y", "key_x", "key_y", "action"},
         "agent_y": {"agent_x", "agent_y", "key_x", "key_y", "action"},
-        "agent_dir": {"agent_dir", "action"},
-        "key_x": {"agent_x", "agent_y", "agent_dir", "key_x", "key_y", "action"},
-        "key_y": {"agent_x", "agent_y", "agent_dir", "key_x", "key_y", "action"},
+        "key_x": {"agent_x", "agent_y", "key_x", "key_y", "action"},
+        "key_y": {"agent_x", "agent_y", "key_x", "key_y", "action"},
         "door0_y": {"door0_y"},
-        "door0_state": {"agent_x", "agent_y", "agent_dir", "key_x", "key_y", "door0_y", "door0_state", "action"},
+        "door0_state": {"agent_x", "agent_y", "key_x", "key_y", "door0_y", "door0_state", "action"},
         "door1_y": {"door1_y"},
-        "door1_state": {"agent_x", "agent_y", "agent_dir", "key_x", "key_y", "door1_y", "door1_state", "action"},
+        "door1_state": {"agent_x", "agent_y", "key_x", "key_y", "door1_y", "door1_state", "action"},
     }
     adj = env.true_graph.adjacency.numpy()
     for j, target in enumerate(env.node_layout.state_names):
@@ -75,7 +74,7 @@ def test_interventions_on_non_parents_never_change_a_child():
     for src in range(len(sizes)):
         for shift in range(1, sizes[src]):
             s, a = states.copy(), actions.copy()
-            if src < 9:
+            if src < 8:
                 s[:, src] = (s[:, src] + shift) % sizes[src]
             else:
                 a = (a + shift) % 6
@@ -113,7 +112,7 @@ def layouts(setting, split, n=2000):
     for ep in range(n):
         env.reset(seed=ep)
         c = env._codes()
-        out.append((c[4], c[5], c[8]))  # key row, door0 row, door1 state
+        out.append((c[3], c[4], c[7]))  # key row, door0 row, door1 state
     return np.array(out)
 
 
@@ -202,6 +201,6 @@ def test_discovery_on_one_door_data_gives_the_second_door_the_first_ones_parents
     edges = set(graph.edges())
     door0 = {s for s, t in edges if t == "door0_state"}
     door1 = {s for s, t in edges if t == "door1_state"}
-    assert {"action", "door0_state", "key_x"} <= door0  # toggling needs the key: found from one-door data
+    assert {"action", "door0_state", "key_x", "agent_x"} <= door0  # toggling needs the key: found from one-door data
     assert door1 == {s.replace("door0", "door1") for s in door0}  # inherited, with door0 -> door1
     assert door0 <= {s for s, t in env.true_graph.edges() if t == "door0_state"}

@@ -205,7 +205,7 @@ def test_tied_nodes_share_parameters_and_mirror_predictions():
     untied = NodeLayout(layout.state, layout.action)
     model = CausalWorldModel(layout, env.true_graph.clone(), hidden_size=16)
     plain = CausalWorldModel(untied, CausalGraph(untied, env.true_graph.adjacency.clone()), hidden_size=16)
-    assert model.weight_ih.shape[0] == 7 and plain.weight_ih.shape[0] == 9
+    assert model.weight_ih.shape[0] == 6 and plain.weight_ih.shape[0] == 8
     assert model.cat_embedding.shape[0] == plain.cat_embedding.shape[0] - 10  # door1_y (6) + door1_state (4)
     rng = np.random.default_rng(0)
     codes = []
@@ -214,7 +214,7 @@ def test_tied_nodes_share_parameters_and_mirror_predictions():
         for _ in range(int(rng.integers(0, 10))):
             env.step(env.expert_action())
         c = env._codes()
-        c[7], c[8] = c[5], c[6]  # second door mirrors the first
+        c[6], c[7] = c[4], c[5]  # second door mirrors the first
         codes.append(c)
     codes = torch.as_tensor(np.array(codes))
     obs = torch.cat([torch.nn.functional.one_hot(codes[:, i], nd.size) for i, nd in enumerate(layout.state)], -1).float()
@@ -222,8 +222,8 @@ def test_tied_nodes_share_parameters_and_mirror_predictions():
     for grad in (True, False):
         with torch.set_grad_enabled(grad):
             out = model.forward_params(obs, act)
-        torch.testing.assert_close(out[:, 8], out[:, 6], atol=1e-6, rtol=0)  # door1_state == door0_state
-        torch.testing.assert_close(out[:, 7], out[:, 5], atol=1e-6, rtol=0)
+        torch.testing.assert_close(out[:, 7], out[:, 5], atol=1e-6, rtol=0)  # door1_state == door0_state
+        torch.testing.assert_close(out[:, 6], out[:, 4], atol=1e-6, rtol=0)
 
 
 def test_tied_graph_and_layout_errors():
