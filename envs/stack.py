@@ -31,8 +31,9 @@ Reward and episode
     ``success_reward`` (1) and ``terminated`` when the tower equals the goal (every slot, empty ones
     included); ``-stack_penalty`` (0.1) for every object stacked. Stop ends the episode as
     ``truncated`` (in this project ``terminated`` means the goal was reached), as does the step limit
-    ``max_steps`` (5); on the training split stop only leaves the tower unchanged (``end_on_stop``).
-    The tower starts empty.
+    ``max_steps`` (5); on the training split stop only leaves the tower unchanged (``end_on_stop``)
+    and the episode goes on after the goal is built (``end_on_success``; the success reward is paid
+    once). The tower starts empty.
 
 Goals (``setting`` x ``split``)
     A goal is a tower of ``k`` objects. ``I``: ``k`` uniform in 1..5, colours and shapes uniform and
@@ -78,6 +79,10 @@ class StackEnv(gym.Env):
             uniform exploration picks stop half of the time (it is one of the two values of the
             ``stop`` node), and ending episodes there would leave the model about two transitions
             per episode.
+        end_on_success (bool, optional): whether building the goal tower ends the episode
+            (``terminated``). Default: on the test split only; training episodes go on to
+            ``max_steps`` (the success reward is paid once, ``info["is_success"]`` stays true), so
+            the data also covers the slots above short training goals (setting ``C``).
         render_mode (str, optional): ``"rgb_array"``.
 
     Examples:
@@ -106,6 +111,7 @@ class StackEnv(gym.Env):
         stack_penalty: float = 0.1,
         goal_seed: int = 0,
         end_on_stop: bool | None = None,
+        end_on_success: bool | None = None,
         render_mode: str | None = None,
     ):
         if setting not in SETTINGS:
@@ -131,6 +137,7 @@ class StackEnv(gym.Env):
         self.success_reward, self.stack_penalty = float(success_reward), float(stack_penalty)
         self.goal_seed = goal_seed
         self.end_on_stop = (split == "test") if end_on_stop is None else bool(end_on_stop)
+        self.end_on_success = (split == "test") if end_on_success is None else bool(end_on_success)
         self.render_mode = render_mode
         # The S setting's training pairing: shape s always has colour pairing[s].
         self.pairing = np.random.default_rng(goal_seed).permutation(c)
@@ -247,6 +254,7 @@ class StackEnv(gym.Env):
         self._state = self.empty_state()
         self._goal = self._sample_goal()
         self._steps = 0
+        self._succeeded = False
         return self._obs(), {"is_success": False}
 
     def step(self, action):
@@ -260,10 +268,15 @@ class StackEnv(gym.Env):
         self._steps += 1
         stacked = bool((self._state != before).any())
         success = bool(np.array_equal(self._state, self._goal))
-        reward = (self.success_reward if success else 0.0) - (self.stack_penalty if stacked else 0.0)
+        first = success and not self._succeeded
+        self._succeeded |= success
+        reward = (self.success_reward if first else 0.0) - (self.stack_penalty if stacked else 0.0)
         stopped = bool(action[2] == 1) and self.end_on_stop
-        truncated = (not success) and (stopped or self._steps >= self.max_steps)
-        return self._obs(), float(reward), success, truncated, {"is_success": success}
+        if self.end_on_success:
+            truncated = (not success) and (stopped or self._steps >= self.max_steps)
+            return self._obs(), float(reward), success, truncated, {"is_success": success}
+        truncated = stopped or self._steps >= self.max_steps
+        return self._obs(), float(reward), False, truncated, {"is_success": self._succeeded}
 
     def render(self):
         if self.render_mode != "rgb_array":

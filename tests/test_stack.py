@@ -21,8 +21,19 @@ def goals(setting, split, n=3000, seed=0):
     return env, out
 
 
+def test_training_episodes_go_on_after_success():
+    env = StackEnv(split="train")
+    env.reset(seed=0)
+    env._goal = env.empty_state()
+    env._goal[0:2] = (1, 2)
+    _, r, term, trunc, info = env.step([1, 2, 0])
+    assert r == pytest.approx(0.9) and not term and info["is_success"]
+    _, r, term, trunc, info = env.step([0, 0, 0])  # goes on: no second success reward
+    assert r == pytest.approx(-0.1) and not term and info["is_success"] and env.tower() == [(1, 2), (0, 0)]
+
+
 def test_dynamics_stack_stop_full_and_reward():
-    env = StackEnv(stack_penalty=0.1)
+    env = StackEnv(stack_penalty=0.1, split="test")
     env.reset(seed=0)
     env._goal = env.empty_state()
     env._goal[0:2] = (1, 2)
