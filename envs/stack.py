@@ -47,10 +47,11 @@ from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
-import torch
 from gymnasium import spaces
 
 from torchrl_grader.graph import CausalGraph, Node, NodeLayout
+
+from .interventions import intervention_graph
 
 __all__ = ["StackEnv", "SETTINGS", "SPLITS"]
 
@@ -198,7 +199,6 @@ class StackEnv(gym.Env):
         """
         rng = np.random.default_rng(seed)
         lay = self.node_layout
-        m, sizes = lay.num_state, [nd.size for nd in lay.sources]
         states = np.stack([rng.integers(0, nd.size, contexts) for nd in lay.state], 1)
         actions = np.stack([rng.integers(0, nd.size, contexts) for nd in lay.action], 1)
         # Bias towards the informative contexts: half of them with an empty slot above a filled one.
@@ -208,17 +208,7 @@ class StackEnv(gym.Env):
             above = height <= i
             states[:half, 2 * i][above] = self.empty_colour
             states[:half, 2 * i + 1][above] = self.empty_shape
-        base = self.batch_transition(states, actions)
-        adj = np.zeros((len(sizes), m), dtype=bool)
-        for src in range(len(sizes)):
-            for shift in range(1, sizes[src]):
-                s, a = states.copy(), actions.copy()
-                if src < m:
-                    s[:, src] = (s[:, src] + shift) % sizes[src]
-                else:
-                    a[:, src - m] = (a[:, src - m] + shift) % sizes[src]
-                adj[src] |= (self.batch_transition(s, a) != base).any(0)
-        return CausalGraph(lay, torch.as_tensor(adj))
+        return intervention_graph(lay, self.batch_transition, states, actions)
 
     # goals --------------------------------------------------------------------------------------
     def _sample_goal(self) -> np.ndarray:

@@ -54,7 +54,6 @@ checked against the minigrid-backed :meth:`step` in the tests)
 from __future__ import annotations
 
 import numpy as np
-import torch
 from gymnasium import spaces
 from minigrid.core.grid import Grid
 from minigrid.core.mission import MissionSpace
@@ -62,6 +61,8 @@ from minigrid.core.world_object import Door, Key
 from minigrid.minigrid_env import MiniGridEnv
 
 from torchrl_grader.graph import CausalGraph, Node, NodeLayout
+
+from .interventions import intervention_graph
 
 __all__ = ["UnlockEnv", "SETTINGS", "SPLITS"]
 
@@ -177,7 +178,6 @@ class UnlockEnv(MiniGridEnv):
         target's next value somewhere."""
         rng = np.random.default_rng(seed)
         lay, n = self.node_layout, self.size
-        m, sizes = lay.num_state, [nd.size for nd in lay.sources]
         s = np.stack([rng.integers(0, nd.size, contexts) for nd in lay.state], 1)
         a = rng.integers(0, 6, contexts)
         half = contexts // 2
@@ -187,17 +187,7 @@ class UnlockEnv(MiniGridEnv):
         d = _DIR_VEC[rng.integers(0, 4, half - half // 2)]
         s[half // 2:half, 2] = np.clip(s[half // 2:half, 0] + d[:, 0], 0, n - 1)  # key next to the agent
         s[half // 2:half, 3] = np.clip(s[half // 2:half, 1] + d[:, 1], 0, n - 1)
-        base = self.batch_transition(s, a)
-        adj = np.zeros((len(sizes), m), dtype=bool)
-        for src in range(len(sizes)):
-            for shift in range(1, sizes[src]):
-                s2, a2 = s.copy(), a.copy()
-                if src < m:
-                    s2[:, src] = (s2[:, src] + shift) % sizes[src]
-                else:
-                    a2 = (a2 + shift) % 6
-                adj[src] |= (self.batch_transition(s2, a2) != base).any(0)
-        return CausalGraph(lay, torch.as_tensor(adj))
+        return intervention_graph(lay, self.batch_transition, s, a[:, None])
 
     # minigrid world -------------------------------------------------------------------------------
     def _gen_grid(self, width, height):

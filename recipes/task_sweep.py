@@ -15,14 +15,11 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import os
 import pathlib
-import subprocess
-import sys
-import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
+from _sweep import run_grader
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PAPER = {  # GRADER row of the paper's main table, success %
@@ -34,19 +31,8 @@ GRAPH_MODES = ("discovered", "full", "true", "offline", "random_policy")
 
 def run_one(experiment: str, setting: str, mode: str, seed: int, out: pathlib.Path, extra: list[str]) -> pathlib.Path:
     run_dir = out / f"{experiment.capitalize()}-{setting}" / mode / f"seed{seed}"
-    if (run_dir / "summary.json").exists():
-        return run_dir
-    cmd = [sys.executable, str(ROOT / "recipes" / "grader.py"), f"+experiment={experiment}", f"env.setting={setting}",
-           f"graph_mode={mode}", f"seed={seed}", "progress_bar=false", "logger.wandb=false", f"hydra.run.dir={run_dir}", *extra]
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    t = time.time()
-    res = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    status = "ok" if res.returncode == 0 else f"FAILED ({res.returncode})"
-    print(f"[{time.strftime('%H:%M:%S')}] {experiment}-{setting} {mode} seed{seed}: {status} in {time.time() - t:.0f}s", flush=True)
-    if res.returncode != 0:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "error.log").write_text(res.stdout[-5000:] + res.stderr[-5000:])
-    return run_dir
+    overrides = [f"+experiment={experiment}", f"env.setting={setting}", f"graph_mode={mode}", f"seed={seed}", *extra]
+    return run_grader(run_dir, overrides, f"{experiment}-{setting} {mode} seed{seed}")
 
 
 def table(experiment: str, settings, modes, out: pathlib.Path, results: pathlib.Path) -> str:
