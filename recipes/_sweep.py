@@ -1,13 +1,30 @@
 """What the sweep scripts share: one ``recipes/grader.py`` run per process, resumable."""
 from __future__ import annotations
 
+import json
 import os
 import pathlib
 import subprocess
 import sys
 import time
 
+import numpy as np
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def aggregate(folder: pathlib.Path) -> dict | None:
+    """Mean / population std over the ``seed*/summary.json`` in ``folder`` (``None`` if there are none):
+    success rate in %, SHD, mean precision / recall / F1, minutes per run and the number of seeds."""
+    sums = [json.loads(p.read_text()) for p in sorted(folder.glob("seed*/summary.json"))]
+    if not sums:
+        return None
+    sr = np.array([s["success_rate"] for s in sums]) * 100
+    shd = np.array([s["shd"] for s in sums], dtype=float)
+    out = {"seeds": len(sums), "sr_mean": sr.mean(), "sr_std": sr.std(), "shd_mean": shd.mean(), "shd_std": shd.std(),
+           "minutes": np.mean([s["wall_time_s"] for s in sums]) / 60}
+    out.update({k: float(np.mean([s[k] for s in sums])) for k in ("precision", "recall", "f1")})
+    return out
 
 
 def run_grader(run_dir: pathlib.Path, overrides: list[str], label: str) -> pathlib.Path:

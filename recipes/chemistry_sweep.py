@@ -14,12 +14,10 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import pathlib
 from concurrent.futures import ThreadPoolExecutor
 
-import numpy as np
-from _sweep import run_grader
+from _sweep import aggregate, run_grader
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -51,21 +49,17 @@ def table(out: pathlib.Path, modes, results: pathlib.Path) -> str:
     rows.append("|---" * (header.count("|") - 1) + "|")
     for task in TASKS:
         for mode in modes:
-            sums = [json.loads(p.read_text()) for p in sorted((out / f"{task[0]}-n{task[1]}-{task[2]}" / mode).glob("seed*/summary.json"))]
-            if not sums:
+            a = aggregate(out / f"{task[0]}-n{task[1]}-{task[2]}" / mode)
+            if a is None:
                 continue
-            sr = np.array([s["success_rate"] for s in sums]) * 100
-            shd = np.array([s["shd"] for s in sums], dtype=float)
-            prec, rec, f1 = (np.mean([s[k] for s in sums]) for k in ("precision", "recall", "f1"))
-            minutes = np.mean([s["wall_time_s"] for s in sums]) / 60
             paper_sr, paper_shd = PAPER[task]
             name = f"Chemistry-{task[0]} n={task[1]} {task[2]}"
-            graph_cells = (f"{shd.mean():.2f} ± {shd.std():.2f} | {paper_shd if paper_shd is not None else '-'} | "
-                           f"{prec:.2f} | {rec:.2f} | {f1:.2f}") if mode != "random_policy" else "- | - | - | - | -"
-            rows.append(f"| {name} | {mode} | {len(sums)} | {sr.mean():.1f} ± {sr.std():.1f} | {paper_sr} | "
-                        f"{graph_cells} | {minutes:.1f} |")
-            csv.append(f"{name},{mode},{len(sums)},{sr.mean():.2f},{sr.std():.2f},{shd.mean():.2f},{shd.std():.2f},"
-                       f"{prec:.3f},{rec:.3f},{f1:.3f},{paper_sr},{paper_shd if paper_shd is not None else ''}")
+            graph_cells = (f"{a['shd_mean']:.2f} ± {a['shd_std']:.2f} | {paper_shd if paper_shd is not None else '-'} | "
+                           f"{a['precision']:.2f} | {a['recall']:.2f} | {a['f1']:.2f}") if mode != "random_policy" else "- | - | - | - | -"
+            rows.append(f"| {name} | {mode} | {a['seeds']} | {a['sr_mean']:.1f} ± {a['sr_std']:.1f} | {paper_sr} | "
+                        f"{graph_cells} | {a['minutes']:.1f} |")
+            csv.append(f"{name},{mode},{a['seeds']},{a['sr_mean']:.2f},{a['sr_std']:.2f},{a['shd_mean']:.2f},{a['shd_std']:.2f},"
+                       f"{a['precision']:.3f},{a['recall']:.3f},{a['f1']:.3f},{paper_sr},{paper_shd if paper_shd is not None else ''}")
     md = "\n".join(rows)
     results.mkdir(parents=True, exist_ok=True)
     (results / "chemistry.md").write_text(md + "\n")

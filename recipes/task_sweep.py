@@ -14,12 +14,10 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import pathlib
 from concurrent.futures import ThreadPoolExecutor
 
-import numpy as np
-from _sweep import run_grader
+from _sweep import aggregate, run_grader
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PAPER = {  # GRADER row of the paper's main table, success %
@@ -43,19 +41,16 @@ def table(experiment: str, settings, modes, out: pathlib.Path, results: pathlib.
     for setting in settings:
         for mode in modes:
             task = f"{experiment.capitalize()}-{setting}"
-            sums = [json.loads(p.read_text()) for p in sorted((out / task / mode).glob("seed*/summary.json"))]
-            if not sums:
+            a = aggregate(out / task / mode)
+            if a is None:
                 continue
-            sr = np.array([s["success_rate"] for s in sums]) * 100
-            shd = np.array([s["shd"] for s in sums], dtype=float)
-            prec, rec, f1 = (np.mean([s[k] for s in sums]) for k in ("precision", "recall", "f1"))
-            minutes = np.mean([s["wall_time_s"] for s in sums]) / 60
             paper = PAPER[experiment][setting]
-            graph = (f"{shd.mean():.2f} ± {shd.std():.2f} | {prec:.2f} | {rec:.2f} | {f1:.2f}"
+            graph = (f"{a['shd_mean']:.2f} ± {a['shd_std']:.2f} | {a['precision']:.2f} | {a['recall']:.2f} | {a['f1']:.2f}"
                      if mode != "random_policy" else "- | - | - | -")
-            rows.append(f"| {task} | {mode} | {len(sums)} | {sr.mean():.1f} ± {sr.std():.1f} | {paper} | {graph} | {minutes:.1f} |")
-            csv.append(f"{task},{mode},{len(sums)},{sr.mean():.2f},{sr.std():.2f},{shd.mean():.2f},{shd.std():.2f},"
-                       f"{prec:.3f},{rec:.3f},{f1:.3f},{paper}")
+            rows.append(f"| {task} | {mode} | {a['seeds']} | {a['sr_mean']:.1f} ± {a['sr_std']:.1f} | {paper} | {graph} | "
+                        f"{a['minutes']:.1f} |")
+            csv.append(f"{task},{mode},{a['seeds']},{a['sr_mean']:.2f},{a['sr_std']:.2f},{a['shd_mean']:.2f},{a['shd_std']:.2f},"
+                       f"{a['precision']:.3f},{a['recall']:.3f},{a['f1']:.3f},{paper}")
     md = "\n".join(rows)
     results.mkdir(parents=True, exist_ok=True)
     (results / f"{experiment}.md").write_text(md + "\n")
