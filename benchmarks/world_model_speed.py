@@ -1,7 +1,7 @@
 """World-model speed against a loop of one ``nn.GRU`` per target node (the authors' structure).
 
 Both models share weights (the reference copies them), outputs are checked equal to 1e-5, then
-median times of (a) forward + backward on a batch of 256 transitions and (b) an imagined rollout of
+median times (calls alternated, see ``timing.paired_median_times``) of (a) forward + backward on a batch of 256 transitions and (b) an imagined rollout of
 700 candidates x 5 steps (forward only, argmax feedback) are printed with their ratio.
 
     python benchmarks/world_model_speed.py
@@ -12,7 +12,7 @@ import argparse
 import torch
 
 import grader_envs
-from timing import median_time
+from timing import paired_median_times
 from reference import LoopGRUWorldModel
 from torchrl_grader import CausalGraph, CausalWorldModel
 
@@ -26,7 +26,7 @@ def onehot_obs(codes, k):
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--hidden", type=int, default=32)
-    p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--device", default="cpu")
     args = p.parse_args()
     dev = torch.device(args.device)
@@ -77,8 +77,8 @@ def main():
                 x = torch.cat([torch.nn.functional.one_hot(l.argmax(-1), c).float() for l in ref(x, acts[t])], -1)
             sync()
 
-        tf, tr = median_time(train_fast, args.repeats), median_time(train_ref, args.repeats)
-        rf, rr = median_time(roll_fast, args.repeats), median_time(roll_ref, args.repeats)
+        tf, tr = paired_median_times([train_fast, train_ref], args.repeats)
+        rf, rr = paired_median_times([roll_fast, roll_ref], args.repeats)
         name = f"{n} objects, {graph_name} ({mode} graph, {graph.num_edges} edges)"
         print(f"{name:34s} {tf * 1e3:8.2f} vs {tr * 1e3:7.2f} {tr / tf:5.1f}x {rf * 1e3:9.2f} vs {rr * 1e3:7.2f} {rr / rf:5.1f}x")
 

@@ -48,6 +48,39 @@ def test_same_outputs_as_per_node_gru_loop(chem, graph_kind):
     assert not torch.allclose(fast[:, 0, :5], ref_model(obs, act)[0], atol=1e-5, rtol=0)
 
 
+@pytest.mark.parametrize("graph_kind", ["true", "full", "random", "no_self"])
+def test_same_gradients_as_per_node_gru_loop(chem, graph_kind):
+    """The hand-written backward of the recursion gives autograd's gradients through ``nn.GRU``."""
+    layout = chem.node_layout
+    gen = torch.Generator().manual_seed(1)
+    adj = {"true": chem.true_graph.adjacency, "full": torch.ones(6, 5, dtype=torch.bool),
+           "random": torch.rand(6, 5, generator=gen) < 0.5,
+           "no_self": chem.true_graph.adjacency & ~torch.eye(6, 5, dtype=torch.bool)}[graph_kind]
+    model = CausalWorldModel(layout, CausalGraph(layout, adj.clone()), hidden_size=8).double()
+    ref = LoopGRUWorldModel(model).double()
+    obs, act = (x.double() for x in random_batch(layout, 32, seed=2))
+    target = torch.randint(5, (32, 5), generator=gen)
+    # Decoder outputs beyond a node's size are padding; the loss only reads the first 5 (all sizes 5).
+    loss = torch.nn.functional.cross_entropy(model.forward_params(obs, act).transpose(1, 2), target)
+    loss.backward()
+    ref_loss = torch.nn.functional.cross_entropy(torch.stack(ref(obs, act), 2), target)
+    ref_loss.backward()
+    torch.testing.assert_close(loss, ref_loss)
+    emb = model.cat_embedding.grad
+    for i, enc in enumerate(ref.encoders):
+        off = int(model._value_offset[i])
+        mine = emb[off:off + layout.sources[i].size].T
+        torch.testing.assert_close(mine, enc.weight.grad if enc.weight.grad is not None else torch.zeros_like(mine))
+    for j, (gru, dec) in enumerate(zip(ref.grus, ref.decoders)):
+        for name, mine in (("weight_ih_l0", model.weight_ih), ("weight_hh_l0", model.weight_hh),
+                           ("bias_ih_l0", model.bias_ih), ("bias_hh_l0", model.bias_hh)):
+            theirs = getattr(gru, name).grad
+            torch.testing.assert_close(mine.grad[j], theirs if theirs is not None else torch.zeros_like(mine[j]))
+        torch.testing.assert_close(model.dec_weight.grad[j, :5], dec.weight.grad)
+        torch.testing.assert_close(model.dec_bias.grad[j, :5], dec.bias.grad)
+    assert model.weight_hh.grad.abs().sum() > 0
+
+
 @pytest.mark.parametrize("graph_kind,limit", [("full", 0), ("full", 5), ("full", 200), ("full", 4000), ("nominal", 30), ("nominal", 125)])
 def test_prefix_tables_equal_the_recursion(graph_kind, limit):
     """Without gradients, targets are split into full lookups, prefix tables + recursion and plain
@@ -240,3 +273,35 @@ def test_tied_graph_and_layout_errors():
     g = CausalGraph.from_edges(layout, [("y0", "s0"), ("s0", "s0"), ("x", "s0"), ("y1", "s0")]).tied()
     assert set(g.edges()) == {("y0", "s0"), ("s0", "s0"), ("x", "s0"), ("y1", "s0"), ("y1", "s1"), ("s1", "s1"), ("x", "s1")}
     assert NodeLayout.from_dict(layout.to_dict()) == layout
+
+
+def test_duplicate_rows_are_computed_once_and_gathered_back(chem, monkeypatch):
+    """Without gradients, a batch with repeated inputs runs the recursion on its distinct rows only
+    and gives exactly the predictions of the plain path."""
+    layout = chem.node_layout
+    model = CausalWorldModel(layout, CausalGraph.full(layout), hidden_size=16, lookup_limit=0)
+    plain = CausalWorldModel(layout, CausalGraph.full(layout), hidden_size=16, lookup_limit=0, dedup_min=0)
+    plain.load_state_dict(model.state_dict())
+    obs, act = random_batch(layout, 40, seed=4)
+    pick = torch.randint(40, (400,), generator=torch.Generator().manual_seed(5))
+    obs, act = obs[pick], act[pick]  # 400 rows, at most 40 distinct
+    seen = []
+    inner = CausalWorldModel._params_from_rows
+
+    def spy(self, observation, *args):
+        seen.append(observation.shape[0])
+        return inner(self, observation, *args)
+
+    monkeypatch.setattr(CausalWorldModel, "_params_from_rows", spy)
+    with torch.no_grad():
+        fast, ref = model.forward_params(obs, act), plain.forward_params(obs, act)
+    assert seen[0] == torch.unique(pick).numel() and seen[1] == 400
+    torch.testing.assert_close(fast, ref, atol=0, rtol=0)
+    # All-distinct batches and gradient-enabled calls take the plain path.
+    seen.clear()
+    model.forward_params(obs, act)
+    with torch.no_grad():
+        model.forward_params(*random_batch(layout, 100, seed=6))
+    assert seen == [400, 100]
+    with pytest.raises(ValueError, match="dedup_min"):
+        CausalWorldModel(layout, CausalGraph.full(layout), dedup_min=-1)

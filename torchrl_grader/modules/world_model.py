@@ -21,7 +21,12 @@ gate arithmetic on small tensors dominates):
 * without gradients (planning), a target whose own value and parents are categorical with few joint
   values (own 5 x action 25 = 125 in 5-object Chemistry) is a pure table lookup: the table of its
   prediction for every input combination is built once per parameter update and reused by every
-  imagined step.
+  imagined step;
+* the recursion itself is one ``torch.autograd.Function`` with a hand-written backward (GRU
+  backpropagation through time on contiguous per-step tensors), checked against autograd through
+  ``nn.GRU`` in the tests;
+* without gradients, a batch is reduced to its distinct input rows before the recursion (planning
+  batches repeat: every candidate starts from the same state).
 """
 from __future__ import annotations
 
@@ -60,6 +65,10 @@ class CausalWorldModel(TensorDictModuleBase):
         lookup_limit (int): without gradients (planning, evaluation), a target whose inputs are all
             categorical with at most this many joint values is predicted by a table lookup, exactly
             equal to the recursion (see :meth:`_lookup_tables`). 0 disables. Default 16384.
+        dedup_min (int): without gradients, a batch of at least this many all-categorical inputs
+            is reduced to its distinct rows before the recursion (when at most 3/4 of the rows are
+            distinct) and the predictions are gathered back: planning batches repeat themselves a
+            lot. 0 disables. Default 64.
 
     Examples:
         >>> import torch
@@ -82,6 +91,7 @@ class CausalWorldModel(TensorDictModuleBase):
         in_keys: Sequence[NestedKey] = ("observation", "action"),
         out_keys: Sequence[NestedKey] = ("predicted_observation", "predicted_params"),
         lookup_limit: int = 16384,
+        dedup_min: int = 64,
     ):
         super().__init__()
         if graph.layout != layout:
@@ -160,6 +170,17 @@ class CausalWorldModel(TensorDictModuleBase):
         self._table_cache: tuple | None = None
         self._weights_cache: dict = {}
         self.lookup_limit = lookup_limit
+        if dedup_min < 0:
+            raise ValueError(f"dedup_min must be >= 0, got {dedup_min}.")
+        self.dedup_min = dedup_min
+        # Mixed-radix strides that turn a row of categorical source codes into one int64 key
+        # (``None`` when the joint value count does not fit, then rows are compared whole).
+        sizes = [nd.size for nd in sources]
+        if not self._src_cont and math.prod(sizes) < 2**62:
+            strides = [math.prod(sizes[i + 1:]) for i in range(s)]
+            self.register_buffer("_joint_strides", torch.tensor(strides, dtype=torch.long), persistent=False)
+        else:
+            self._joint_strides = None
         # Runs of consecutive nodes of the same kind and size: one reshape + argmax per run.
         self._obs_runs = _runs(layout.state)
         self._act_runs = _runs(layout.action)
@@ -258,7 +279,12 @@ class CausalWorldModel(TensorDictModuleBase):
                 (torch.arange(active) * self._num_values)[:, None].to(device),  # row offset of each target's gi table
             ))
         inverse = torch.argsort(order)  # un-permutes the output when ``targets`` are all of them
-        return order.to(device), own[order].to(device), steps, inverse.to(device)
+        # Every step's sources and gi-table row offsets, concatenated: one gather for all steps.
+        gather = (
+            (torch.cat([st[1] for st in steps]), torch.cat([st[4] for st in steps]).flatten()[:, None])
+            if steps else None
+        )
+        return order.to(device), own[order].to(device), steps, inverse.to(device), gather
 
     def _lookup_tables(self, structure):
         """Tables of the lookup targets' predictions and of the prefix targets' hidden states over
@@ -344,9 +370,32 @@ class CausalWorldModel(TensorDictModuleBase):
         batch_shape = observation.shape[:-1]
         observation = observation.reshape(-1, observation.shape[-1])
         action = action.reshape(-1, action.shape[-1]).to(observation.dtype)
-        b, m = observation.shape[0], self._m
+        b = observation.shape[0]
         structure = self._structure()
         rows, conts = self._source_values(observation, action)  # rows [B, S]
+        inverse = None
+        if (self.dedup_min and b >= self.dedup_min and conts is None and not torch.is_grad_enabled()
+                and structure["rest"] is not None):
+            # Identical inputs give identical predictions: planning batches repeat themselves a lot
+            # (every candidate starts from the same state; many action sequences meet again), so
+            # the recursion runs on the distinct input rows only and the result is gathered back.
+            if self._joint_strides is not None:
+                unique, inverse = torch.unique((rows - self._value_offset) @ self._joint_strides, return_inverse=True)
+            else:
+                unique, inverse = torch.unique(rows, dim=0, return_inverse=True)
+            if unique.shape[0] > 0.75 * b:
+                inverse = None
+            else:
+                first = torch.empty(unique.shape[0], dtype=torch.long, device=rows.device)
+                first.scatter_(0, inverse, torch.arange(b, device=rows.device))
+                rows, observation = rows.index_select(0, first), observation.index_select(0, first)
+        out = self._params_from_rows(observation, rows, conts, structure)
+        if inverse is not None:
+            out = out.index_select(0, inverse)
+        return out.reshape(*batch_shape, self._m, self._o)
+
+    def _params_from_rows(self, observation, rows, conts, structure) -> torch.Tensor:
+        b, m = observation.shape[0], self._m
         use_tables = not torch.is_grad_enabled() and bool(structure["lookup"] or structure["prefix"])
         plan = structure["rest"] if use_tables else structure["recursive"]
         out = observation.new_empty(b, m, self._o)
@@ -361,15 +410,15 @@ class CausalWorldModel(TensorDictModuleBase):
                 table, row_offsets, strides = tables["prefix"]
                 h_start = (structure["prefix_pos"], table[(_mixed_radix(codes, strides) + row_offsets).T])  # [n_p, B, H]
         if plan is not None:
-            order, own, steps, inverse = plan
-            res = self._recurse(observation, rows, conts, order, own, steps, h_start)
+            order, own, steps, inverse, gather = plan
+            res = self._recurse(observation, rows, conts, order, own, steps, gather, h_start)
             if use_tables:
                 out[:, order] = res.transpose(0, 1)
             else:  # every target recursed: un-permute with a gather (cheap backward)
                 out = res.index_select(0, inverse).transpose(0, 1)
-        return out.reshape(*batch_shape, m, self._o)
+        return out
 
-    def _recurse(self, observation, rows, conts, order, own, steps, h_start=None):
+    def _recurse(self, observation, rows, conts, order, own, steps, gather, h_start=None):
         """Batched GRU recursion of the targets ``order``; returns ``[len(order), B, O]``.
 
         Written for autograd's cost on small tensors: every gather is an ``index_select`` (its
@@ -398,33 +447,31 @@ class CausalWorldModel(TensorDictModuleBase):
         hcur = h0 * own[:, None, None].to(h0.dtype)
         if h_start is not None:  # hidden states after the table-covered prefixes (no gradients)
             hcur[h_start[0]] = h_start[1]
-        prefix = {}  # weights of the first `active` targets, sliced once per distinct prefix
-
-        def weights(active):
-            if active not in prefix:
-                prefix[active] = (w_hh_rz[:active], w_hh_n[:active], b_hh_n[:active], w_ih[:active], b_in[:active])
-            return prefix[active]
-
-        finished = []
-        for active, src, all_cat, all_cont, value_offset in steps:
-            if active < hcur.shape[0]:
-                hcur, done = hcur.split([active, hcur.shape[0] - active])
-                finished.append(done)
-            wrz, wn, bn, wi, bi = weights(active)
-            gi = None
-            if not all_cont:
-                idx = rows.index_select(1, src).T + value_offset
-                gi = gi_table.index_select(0, idx.reshape(-1)).view(active, b, 3 * h)
-            if not all_cat:
-                x = cont_emb[:, self._cont_pos[src]].transpose(0, 1)  # [active, B, H]
-                gi_c = torch.baddbmm(bi[:, None, :], x, wi.transpose(1, 2))
-                gi = gi_c if gi is None else torch.where(self._src_is_cat[src][:, None, None], gi, gi_c)
-            gi_rz, gi_n = gi.split([2 * h, h], -1)
-            r, z = torch.sigmoid(torch.baddbmm(gi_rz, hcur, wrz)).chunk(2, -1)
-            n = torch.tanh(torch.addcmul(gi_n, r, torch.baddbmm(bn, hcur, wn)))
-            hcur = torch.lerp(n, hcur, z)
-        finished.append(hcur)
-        hs = torch.cat(finished[::-1], 0) if len(finished) > 1 else hcur  # plan order
+        actives = tuple(step[0] for step in steps)
+        if not steps:
+            return torch.baddbmm(w["dec_bias"], hcur, w["dec_weight"])
+        # Input-gate terms: rows of the (target, categorical value) table, one gather index for all
+        # steps; with continuous sources the per-step terms themselves form the table.
+        if all(step[2] for step in steps):
+            table = gi_table
+            idx = (rows.index_select(1, gather[0]).T + gather[1]).reshape(-1)
+        else:
+            gis = []
+            for active, src, all_cat, all_cont, value_offset in steps:
+                wi, bi = w_ih[:active], b_in[:active]
+                gi = None
+                if not all_cont:
+                    idx = rows.index_select(1, src).T + value_offset
+                    gi = gi_table.index_select(0, idx.reshape(-1)).view(active, b, 3 * h)
+                if not all_cat:
+                    x = cont_emb[:, self._cont_pos[src]].transpose(0, 1)  # [active, B, H]
+                    gi_c = torch.baddbmm(bi[:, None, :], x, wi.transpose(1, 2))
+                    gi = gi_c if gi is None else torch.where(self._src_is_cat[src][:, None, None], gi, gi_c)
+                gis.append(gi.reshape(-1, 3 * h))
+            table = torch.cat(gis, 0)
+            idx = torch.arange(table.shape[0], device=table.device)
+        tab_rz, tab_n = table.split([2 * h, h], -1)
+        hs = _GRURecursion.apply(tab_rz, tab_n, idx, hcur, w_hh_rz, w_hh_n, b_hh_n, actives)  # [k, B, H], plan order
         return torch.baddbmm(w["dec_bias"], hs, w["dec_weight"])
 
     def _recursion_weights(self, order, emb, need_gi_table: bool):
@@ -515,3 +562,83 @@ def _gru_cell(gi: torch.Tensor, gh: torch.Tensor, h: torch.Tensor) -> torch.Tens
     r, z = torch.sigmoid(gi_rz + gh_rz).chunk(2, -1)
     n = torch.tanh(torch.addcmul(gi_n, r, gh_n))
     return torch.lerp(n, h, z)
+
+
+class _GRURecursion(torch.autograd.Function):
+    """The GRU recursion of all targets over their parent steps, with a hand-written backward.
+
+    ``forward(tab_rz, tab_n, idx, h, w_rz, w_n, b_n, actives)``: the input-gate terms of step ``l``
+    are rows ``idx[B * sum(actives[:l]) : B * sum(actives[:l + 1])]`` of ``tab_rz`` ``[R, 2H]`` (r/z
+    gates, recurrent r/z bias folded in) and ``tab_n`` ``[R, H]`` (new gate), viewed as
+    ``[actives[l], B, .]``: step ``l`` updates the first ``actives[l]`` targets. ``h`` ``[k, B, H]``
+    holds the initial hidden states, ``w_rz`` ``[k, H, 2H]`` / ``w_n`` ``[k, H, H]`` the transposed
+    recurrent weights and ``b_n`` ``[k, 1, H]`` the recurrent bias of the new gate. Returns every
+    target's hidden state after its last step, ``[k, B, H]``.
+
+    Why by hand: on a CPU at these sizes autograd's per-op bookkeeping and the generic backward
+    formulas (``lerp``, ``addcmul``, ``split``/``cat``, the ``index_select`` of the gate terms) cost
+    as much as the arithmetic. The backward is the textbook GRU backpropagation through time on
+    contiguous per-step tensors, accumulating the weight gradients in place and the gate-table
+    gradients with one ``index_add_`` per step.
+    """
+
+    @staticmethod
+    def forward(ctx, tab_rz, tab_n, idx, h, w_rz, w_n, b_n, actives):
+        b, hd = h.shape[1], h.shape[-1]
+        saved, off = [], 0
+        hcur, finished = h, []
+        for a in actives:
+            if a < hcur.shape[0]:
+                hcur, done = hcur.split([a, hcur.shape[0] - a])
+                finished.append(done)
+            rows = idx[off:off + a * b]
+            off += a * b
+            rz = tab_rz.index_select(0, rows).view(a, b, 2 * hd).baddbmm_(hcur, w_rz[:a]).sigmoid_()
+            ghn = torch.baddbmm(b_n[:a], hcur, w_n[:a])
+            n = tab_n.index_select(0, rows).view(a, b, hd).addcmul_(rz[..., :hd], ghn).tanh_()
+            hnew = torch.lerp(n, hcur, rz[..., hd:])
+            saved.append((hcur, rz, n, ghn))
+            hcur = hnew
+        finished.append(hcur)
+        out = torch.cat(finished[::-1], 0) if len(finished) > 1 else hcur
+        ctx.saved = saved
+        ctx.actives = actives
+        ctx.save_for_backward(idx, w_rz, w_n)
+        ctx.table_shapes = (tab_rz.shape, tab_n.shape)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        idx, w_rz, w_n = ctx.saved_tensors
+        actives, saved = ctx.actives, ctx.saved
+        b, hd = grad_out.shape[1], grad_out.shape[-1]
+        need_rz, need_n, _, need_h, need_wrz, need_wn, need_bn = ctx.needs_input_grad[:7]
+        dtab_rz = grad_out.new_zeros(ctx.table_shapes[0]) if need_rz else None
+        dtab_n = grad_out.new_zeros(ctx.table_shapes[1]) if need_n else None
+        dw_rz = torch.zeros_like(w_rz) if need_wrz else None
+        dw_n = torch.zeros_like(w_n) if need_wn else None
+        db_n = grad_out.new_zeros(w_n.shape[0], 1, hd) if need_bn else None
+        dh = grad_out.clone()
+        off = idx.shape[0]
+        for a, (hprev, rz, n, ghn) in zip(reversed(actives), reversed(saved)):
+            off -= a * b
+            rows = idx[off:off + a * b]
+            r, z = rz[..., :hd], rz[..., hd:]
+            d = dh[:a]
+            # h' = n + z (h - n);  n = tanh(gi_n + r * ghn);  [r, z] = sigmoid(gi_rz + h W_rz)
+            dpre_n = (d - d * z).mul_(1 - n * n)
+            dpre_rz = torch.cat([dpre_n * ghn, d * (hprev - n)], -1).mul_(rz - rz * rz)
+            dghn = dpre_n * r
+            dprev = (d * z).baddbmm_(dpre_rz, w_rz[:a].transpose(1, 2)).baddbmm_(dghn, w_n[:a].transpose(1, 2))
+            if need_rz:
+                dtab_rz.index_add_(0, rows, dpre_rz.view(-1, 2 * hd))
+            if need_n:
+                dtab_n.index_add_(0, rows, dpre_n.view(-1, hd))
+            if need_wrz:
+                dw_rz[:a].baddbmm_(hprev.transpose(1, 2), dpre_rz)
+            if need_wn:
+                dw_n[:a].baddbmm_(hprev.transpose(1, 2), dghn)
+            if need_bn:
+                db_n[:a] += dghn.sum(1, keepdim=True)
+            dh[:a] = dprev
+        return dtab_rz, dtab_n, None, (dh if need_h else None), dw_rz, dw_n, db_n, None
