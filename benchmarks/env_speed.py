@@ -1,8 +1,9 @@
 """Single-process env speed: random-action steps per second, resets included.
 
-Targets (issue): Stack >= 2,000 steps/s, Unlock >= 500 steps/s. For Unlock, minigrid's stock
-``MiniGrid-Unlock-v0`` (same library, image observations, turn-based actions) runs in the same
-process as a reference.
+Targets (issue): Stack >= 2,000 steps/s, Unlock >= 500 steps/s, Crash >= 200 steps/s. For Unlock,
+minigrid's stock ``MiniGrid-Unlock-v0`` (same library, image observations, turn-based actions) runs
+in the same process as a reference; for Crash, highway-env's stock ``highway-v0`` with its default
+config (fewer steps: it is slow).
 
     python benchmarks/env_speed.py --steps 20000
 """
@@ -12,6 +13,7 @@ import argparse
 import time
 
 import gymnasium as gym
+import highway_env  # noqa: F401  (registers highway-v0)
 import minigrid  # noqa: F401  (registers MiniGrid-*)
 
 import grader_envs  # noqa: F401
@@ -41,8 +43,11 @@ def main():
     ref = steps_per_second("MiniGrid-Unlock-v0", args.steps)
     for env_id in ("grader/Unlock-I-train-v0", "grader/Unlock-C-test-v0"):
         rows.append((env_id, steps_per_second(env_id, args.steps), 500, ref))
+    hw_ref = steps_per_second("highway-v0", max(args.steps // 100, 50))
+    crash = [(env_id, steps_per_second(env_id, args.steps), 200, hw_ref) for env_id in ("grader/Crash-I-train-v0", "grader/Crash-C-test-v0")]
     print(f"{'env':34s} {'steps/s':>10s} {'target':>8s}  vs minigrid MiniGrid-Unlock-v0 ({ref:,.0f} steps/s)")
-    for name, sps, target, reference in rows:
+    print(f"{'':34s} {'':>10s} {'':>8s}  (Crash: vs highway-env highway-v0, {hw_ref:,.1f} steps/s)")
+    for name, sps, target, reference in rows + crash:
         tgt = f"{target:>8,d}" if target else f"{'-':>8s}"
         ratio = f"{sps / reference:.1f}x" if reference else ""
         ok = "" if target is None else ("  ok" if sps >= target else "  BELOW TARGET")

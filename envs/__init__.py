@@ -18,7 +18,7 @@ from .chemistry import ChemistryEnv
 from .stack import StackEnv
 from .unlock import UnlockEnv
 
-__all__ = ["ChemistryEnv", "CHEMISTRY_GRAPHS", "StackEnv", "UnlockEnv", "make_chemistry", "registered_ids"]
+__all__ = ["ChemistryEnv", "CHEMISTRY_GRAPHS", "CrashEnv", "StackEnv", "UnlockEnv", "make_chemistry", "registered_ids"]
 
 
 def _register(env_id: str, entry_point: str, **kwargs) -> None:
@@ -39,6 +39,20 @@ _register("grader/Unlock-v0", "grader_envs.unlock:UnlockEnv")
 for _setting in ("I", "S", "C"):
     for _split in ("train", "test"):
         _register(f"grader/Unlock-{_setting}-{_split}-v0", "grader_envs.unlock:UnlockEnv", setting=_setting, split=_split)
+
+# Crash: imported lazily (highway-env takes about a second to import), see __getattr__ below.
+_register("grader/Crash-v0", "grader_envs.crash:CrashEnv")
+for _setting in ("I", "S", "C"):
+    for _split in ("train", "test"):
+        _register(f"grader/Crash-{_setting}-{_split}-v0", "grader_envs.crash:CrashEnv", setting=_setting, split=_split)
+
+
+def __getattr__(name: str):
+    if name == "CrashEnv":
+        from .crash import CrashEnv
+
+        return CrashEnv
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def registered_ids() -> list[str]:

@@ -19,6 +19,7 @@ MODULES = [
     "torchrl_grader.envs.transforms",
     "torchrl_grader.trainers.hooks",
     "grader_envs.chemistry",
+    "grader_envs.crash",
     "grader_envs.stack",
     "grader_envs.unlock",
 ]

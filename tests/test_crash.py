@@ -1,0 +1,224 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from scipy.stats import ks_2samp
+from torchrl.envs import GymEnv
+from torchrl.envs.utils import check_env_specs
+
+import grader_envs
+from grader_envs.crash import ABSENT, HIT, NOT_HIT, CrashEnv, _contexts
+
+
+def test_registered_ids():
+    ids = grader_envs.registered_ids()
+    assert "grader/Crash-v0" in ids
+    for setting in "ISC":
+        for split in ("train", "test"):
+            env = gym.make(f"grader/Crash-{setting}-{split}-v0").unwrapped
+            assert (env.setting, env.split) == (setting, split)
+
+
+def test_layout_uses_highway_env_objects():
+    from highway_env.road.road import Road
+    from highway_env.vehicle.kinematics import Vehicle
+
+    env = CrashEnv()
+    assert isinstance(env.road, Road) and all(isinstance(v, Vehicle) for v in env.road.vehicles)
+    lay = env.node_layout
+    assert lay.state_dim == 30 and lay.action_dim == 8 and env.action_space.shape == (8,)
+    assert {nd.kind for nd in lay.state[:12]} == {"continuous"} and lay.state[12].kind == "categorical"
+
+
+def test_checkers_render_and_seeding():
+    env = CrashEnv(render_mode="rgb_array")
+    check_env(env, skip_render_check=False)
+    check_env_specs(GymEnv("grader/Crash-C-test-v0"))
+    env.reset(seed=3)
+    before = env.render().copy()
+    for _ in range(5):
+        env.step(env.expert_action())
+    after = env.render()
+    assert before.shape == (160, 600, 3) and before.dtype == np.uint8 and (before != after).any()
+    a, b = CrashEnv(), CrashEnv()
+    for env in (a, b):
+        env.reset(seed=7)
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        act = rng.uniform(-1, 1, 8).astype(np.float32)
+        oa, ra, *_ = a.step(act)
+        ob, rb, *_ = b.step(act)
+        assert np.array_equal(oa["observation"], ob["observation"]) and ra == rb
+    c = CrashEnv()
+    assert not np.array_equal(c.reset(seed=8)[0]["observation"], b.reset(seed=7)[0]["observation"])
+
+
+def test_transition_equals_step():
+    env = CrashEnv(setting="C", split="test")
+    rng = np.random.default_rng(0)
+    for ep in range(5):
+        env.reset(seed=ep)
+        for _ in range(30):
+            s = env.get_state()
+            a = env.expert_action() if rng.random() < 0.7 else rng.uniform(-1, 1, 8).astype(np.float32)
+            pred = env.transition(s, a)
+            assert np.array_equal(env.get_state(), s)  # transition leaves the episode as it was
+            obs, *_ = env.step(a)
+            assert np.allclose(obs["observation"], pred.astype(np.float32))
+
+
+def _parents(graph, target):
+    return set(graph.parents(target))
+
+
+def test_true_graph_has_the_causal_story():
+    g = CrashEnv().true_graph
+    assert {"car1_pos", "ped0_pos", "ego_pos", "ego_vel"} <= _parents(g, "ego_vel")  # occlusion -> braking
+    assert {"ped0_pos", "ego_pos", "ego_vel", "crash0"} <= _parents(g, "crash0")
+    for car in ("car2", "car3"):
+        for target in g.layout.state_names:
+            if not target.startswith(car):
+                assert not {f"{car}_pos", f"{car}_vel", f"{car}_act"} & _parents(g, target), (car, target)
+    assert _parents(g, "ego_pos") == {"ego_pos", "ego_vel"}
+    # the two pedestrian slots are instances of one type
+    assert {p.replace("0", "1") for p in _parents(g, "crash0")} == _parents(g, "crash1")
+    assert g.tied().adjacency.sum() == g.adjacency.sum()
+
+
+def test_interventions_on_non_parents_never_change_a_child():
+    env = CrashEnv()
+    rng = np.random.default_rng(123)
+    states, actions = _contexts(150, rng)  # other contexts than the derivation's
+    adj = env.true_graph.adjacency.numpy()
+    lay = env.node_layout
+    cuts = np.concatenate([[0], np.cumsum([nd.size for nd in lay.state])])
+    a_cuts = np.concatenate([[0], np.cumsum([nd.size for nd in lay.action])])
+    base = env.batch_transition(states, actions)
+    for src, node in enumerate(lay.sources):
+        s, a = states.copy(), actions.copy()
+        if src < lay.num_state:
+            lo, hi = cuts[src], cuts[src + 1]
+            s[:, lo:hi] = s[rng.permutation(len(s)), lo:hi] if node.kind == "continuous" else np.eye(node.size)[
+                rng.integers(node.size, size=len(s))]
+        else:
+            lo, hi = a_cuts[src - lay.num_state], a_cuts[src - lay.num_state + 1]
+            a[:, lo:hi] = rng.uniform(-1, 1, (len(a), hi - lo))
+        diff = env.batch_transition(s, a) != base
+        changed = np.array([diff[:, cuts[j]:cuts[j + 1]].any() for j in range(lay.num_state)])
+        assert not (changed & ~adj[src]).any(), (node.name, [lay.state_names[j] for j in np.flatnonzero(changed & ~adj[src])])
+
+
+def test_car1_blocks_the_view_and_a_hidden_pedestrian_is_hit():
+    env = CrashEnv()
+    env.reset(seed=0)
+    state = env.get_state()
+    state[0:4] = [0.0, 0.0, 6.0, 0.0]  # ego
+    state[4:8] = [8.0, 3.5, 0.0, -np.pi / 2]  # pedestrian in Car 1's lane, 8 m ahead
+    state[12:16] = [5.0, 4.0, 0.0, 0.0]  # Car 1 between them
+    env.set_state(state)
+    assert not env._ego_sees_a_pedestrian()
+    assert env.transition(state, np.zeros(8))[2] > 6.0 - 1e-9  # no braking
+    state[12:14] = [-20.0, 4.0]  # Car 1 elsewhere
+    env.set_state(state)
+    assert env._ego_sees_a_pedestrian()
+    assert env.transition(state, np.zeros(8))[2] < 6.0  # brakes
+    # a hidden pedestrian stepping out in front: the ego cannot stop and hits it
+    env.reset(seed=0)
+    state[12:14] = [5.0, 4.0]
+    state[4:6] = [6.5, 2.6]
+    env.set_state(state)
+    for _ in range(10):
+        env.step(np.array([1, 0, 0, 0, 0, 0, 0, 0], dtype=np.float32))
+    assert env.crash[0] == HIT
+
+
+def distances(setting, split, n=300):
+    env = CrashEnv(setting=setting, split=split)
+    out = []
+    for ep in range(n):
+        obs, _ = env.reset(seed=ep)
+        s = obs["observation"]
+        out.append((s[4] - s[0], s[25] , np.argmax(s[27:30])))  # ego-ped0 distance, crash0 not-hit, crash1 code
+    return np.array(out)
+
+
+def test_setting_S_distance_constant_only_in_training():
+    train, test = distances("S", "train"), distances("S", "test")
+    assert train[:, 0].std() < 1e-5
+    assert test[:, 0].std() > 2.0
+    assert ks_2samp(train[:, 0], test[:, 0]).pvalue < 1e-6
+
+
+def test_setting_C_second_pedestrian_only_at_test():
+    train, test = distances("C", "train", 100), distances("C", "test", 100)
+    assert (train[:, 2] == ABSENT).all() and (test[:, 2] == NOT_HIT).all()
+    obs, _ = CrashEnv(setting="C", split="test").reset(seed=0)
+    assert obs["desired_goal"].tolist() == [0, 1, 0, 0, 1, 0]  # both hit
+    obs, _ = CrashEnv(setting="C", split="train").reset(seed=0)
+    assert obs["desired_goal"].tolist() == [0, 1, 0, 0, 0, 1]  # one hit, second absent
+
+
+def test_setting_I_train_and_test_agree():
+    train, test = distances("I", "train"), distances("I", "test")
+    assert ks_2samp(train[:, 0], test[:, 0]).pvalue > 1e-3
+    assert train[:, 0].std() > 2.0
+
+
+def test_expert_reaches_the_goal_often():
+    env = gym.make("grader/Crash-I-test-v0").unwrapped
+    wins = 0
+    for ep in range(40):
+        env.reset(seed=ep)
+        for _ in range(env.max_steps):
+            _, reward, term, trunc, info = env.step(env.expert_action())
+            if term or trunc:
+                break
+        wins += int(term and reward == 1.0 and info["is_success"])
+    assert wins >= 16, wins  # about 60 %; random actions almost never crash
+    rand, rng = 0, np.random.default_rng(0)
+    for ep in range(40):
+        env.reset(seed=ep)
+        for _ in range(env.max_steps):
+            _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, 8).astype(np.float32))
+            if term or trunc:
+                break
+        rand += int(term)
+    assert rand < wins
+
+
+def test_training_episodes_go_on_after_success_and_reward_once():
+    env = CrashEnv(setting="I", split="train")
+    for ep in range(20):
+        env.reset(seed=ep)
+        rewards = []
+        for _ in range(30):
+            _, r, term, trunc, info = env.step(env.expert_action())
+            assert not term
+            rewards.append(r)
+        if info["is_success"]:
+            assert trunc and sum(rewards) == 1.0
+            g = env.compute_reward(np.stack([env._obs()["achieved_goal"]] * 2), np.stack([env._obs()["desired_goal"]] * 2))
+            assert g.tolist() == [1.0, 1.0]
+            return
+    pytest.fail("no training episode reached the goal")
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"setting": "X"}, "Unknown setting 'X' for Crash"),
+    ({"split": "val"}, "Unknown split 'val'"),
+    ({"max_steps": 0}, "max_steps must be an int >= 1"),
+    ({"max_steps": 2.5}, "max_steps must be an int >= 1"),
+    ({"render_mode": "human"}, "Unknown render_mode"),
+])
+def test_bad_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        CrashEnv(**kwargs)
+
+
+def test_bad_action():
+    env = CrashEnv()
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="Invalid action"):
+        env.step(np.zeros(7))
+    with pytest.raises(ValueError, match="Invalid action"):
+        env.step(np.full(8, np.nan))
