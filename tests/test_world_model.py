@@ -305,3 +305,23 @@ def test_duplicate_rows_are_computed_once_and_gathered_back(chem, monkeypatch):
     assert seen == [400, 100]
     with pytest.raises(ValueError, match="dedup_min"):
         CausalWorldModel(layout, CausalGraph.full(layout), dedup_min=-1)
+
+
+def test_tied_continuous_nodes_keep_their_own_values():
+    """Tied continuous instances share weights but are embedded from their own values: swapping
+    the two instances' values swaps their predictions."""
+    p0, p1 = Node("p0", 2, "continuous"), Node("p1", 2, "continuous")
+    layout = NodeLayout([p0, p1, Node("c", 3)], [Node("u", 2, "continuous")], tied=[("p0", "p1")])
+    model = CausalWorldModel(layout, CausalGraph.full(layout).tied(), hidden_size=8)
+    assert model.cont_weight.shape[0] == 2  # one slot for p0/p1, one for u
+    g = torch.Generator().manual_seed(0)
+    x0, x1 = torch.randn(16, 2, generator=g), torch.randn(16, 2, generator=g)
+    c = torch.nn.functional.one_hot(torch.randint(3, (16,), generator=g), 3).float()
+    act = torch.randn(16, 2, generator=g)
+    for grad in (True, False):
+        with torch.set_grad_enabled(grad):
+            out = model.forward_params(torch.cat([x0, x1, c], -1), act)
+            swapped = model.forward_params(torch.cat([x1, x0, c], -1), act)
+        assert not torch.allclose(out[:, 0], out[:, 1])
+        torch.testing.assert_close(swapped[:, 0], out[:, 1], atol=1e-6, rtol=0)
+        torch.testing.assert_close(swapped[:, 1], out[:, 0], atol=1e-6, rtol=0)

@@ -157,7 +157,11 @@ class CausalWorldModel(TensorDictModuleBase):
         cont_slots = sorted({canon[i] for i in self._src_cont})
         for i in self._src_cont:
             pos[i] = cont_slots.index(canon[i])
-        self.register_buffer("_cont_pos", pos, persistent=False)
+        self.register_buffer("_cont_pos", pos, persistent=False)  # parameter slot of a continuous source
+        row = torch.zeros(s, dtype=torch.long)
+        row[self._src_cont] = torch.arange(len(self._src_cont))
+        self.register_buffer("_cont_row", row, persistent=False)  # its column in ``conts`` / ``cont_emb``
+        self.register_buffer("_cont_slot", pos[self._src_cont].clone(), persistent=False)
         self.register_buffer("_param_of", param_of, persistent=False)
         is_cat = torch.zeros(s, dtype=torch.bool)
         is_cat[self._src_cat] = True
@@ -430,7 +434,9 @@ class CausalWorldModel(TensorDictModuleBase):
         b, k, h, nv = observation.shape[0], len(order), self.hidden_size, self._num_values
         emb = torch.tanh(self.cat_embedding)  # [V, H]
         cont_emb = (
-            torch.tanh(torch.einsum("bsd,shd->bsh", conts, self.cont_weight) + self.cont_bias)
+            # one embedding per continuous source; tied instances share their type's weights
+            torch.tanh(torch.einsum("bsd,shd->bsh", conts, self.cont_weight.index_select(0, self._cont_slot))
+                       + self.cont_bias.index_select(0, self._cont_slot))
             if conts is not None else None
         )
         w = self._recursion_weights(order, emb, any(not step[3] for step in steps))
@@ -443,7 +449,7 @@ class CausalWorldModel(TensorDictModuleBase):
         else:
             h0 = observation.new_zeros(k, b, h)
         if cont_emb is not None and (~tgt_cat).any():
-            h0 = torch.where(tgt_cat[:, None, None], h0, cont_emb[:, self._cont_pos[order]].transpose(0, 1))
+            h0 = torch.where(tgt_cat[:, None, None], h0, cont_emb[:, self._cont_row[order]].transpose(0, 1))
         hcur = h0 * own[:, None, None].to(h0.dtype)
         if h_start is not None:  # hidden states after the table-covered prefixes (no gradients)
             hcur[h_start[0]] = h_start[1]
@@ -464,7 +470,7 @@ class CausalWorldModel(TensorDictModuleBase):
                     idx = rows.index_select(1, src).T + value_offset
                     gi = gi_table.index_select(0, idx.reshape(-1)).view(active, b, 3 * h)
                 if not all_cat:
-                    x = cont_emb[:, self._cont_pos[src]].transpose(0, 1)  # [active, B, H]
+                    x = cont_emb[:, self._cont_row[src]].transpose(0, 1)  # [active, B, H]
                     gi_c = torch.baddbmm(bi[:, None, :], x, wi.transpose(1, 2))
                     gi = gi_c if gi is None else torch.where(self._src_is_cat[src][:, None, None], gi, gi_c)
                 gis.append(gi.reshape(-1, 3 * h))
