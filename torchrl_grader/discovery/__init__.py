@@ -4,9 +4,16 @@ from __future__ import annotations
 from tensordict import TensorDictBase
 
 from ..graph import CausalGraph, NodeLayout
-from .independence import STATISTICS, TESTS, categorical_pvalues
+import torch
 
-__all__ = ["discover", "independence_pvalues", "categorical_pvalues", "TESTS", "STATISTICS", "DEFAULT_TEST"]
+from ..graph import Node
+from .independence import STATISTICS, TESTS, categorical_pvalues
+from .regression import conditioning_sets, regression_pvalues
+
+__all__ = ["discover", "independence_pvalues", "categorical_pvalues", "regression_pvalues", "conditioning_sets",
+           "TESTS", "STATISTICS", "CATEGORICAL_PAIRS", "DEFAULT_TEST"]
+
+CATEGORICAL_PAIRS = ("chi2", "regression")
 
 # Default test: chosen by SHD measured in benchmarks/discovery_accuracy.py (see README, "Discovery"):
 # the conditional test recovers parent->child edges that only show through a co-parent's
@@ -22,6 +29,13 @@ def independence_pvalues(
     statistic: str = "pearson",
     correction: bool = True,
     min_samples: int = 20,
+    categorical_pairs: str = "chi2",
+    num_features: int = 24,
+    z_features: int = 128,
+    folds: int = 5,
+    ridge: float = 1e-3,
+    bandwidth: float = 1.0,
+    generator: torch.Generator | int | None = None,
 ):
     """p-values ``[M + N, M]`` of the independence of every source at ``t`` and target at ``t + 1``.
 
@@ -31,6 +45,8 @@ def independence_pvalues(
         raise ValueError(f"Unknown test {test!r}; expected one of {TESTS}.")
     if statistic not in STATISTICS:
         raise ValueError(f"Unknown statistic {statistic!r}; expected one of {STATISTICS}.")
+    if categorical_pairs not in CATEGORICAL_PAIRS:
+        raise ValueError(f"Unknown categorical_pairs {categorical_pairs!r}; expected one of {CATEGORICAL_PAIRS}.")
     for key in ("observation", "action", ("next", "observation")):
         if key not in data.keys(True):
             raise KeyError(f"discover needs the key {key!r} in the data; found {sorted(map(str, data.keys(True, True)))}.")
@@ -45,13 +61,29 @@ def independence_pvalues(
             f"discover got {n} transitions, fewer than min_samples={min_samples}: too few for an "
             f"independence test; collect more data or lower min_samples."
         )
-    if not layout.all_categorical:
-        kinds = sorted({nd.name for nd in layout.sources if not nd.is_categorical})
-        raise NotImplementedError(
-            f"discover has only the categorical (chi-square) test so far; continuous nodes {kinds} "
-            "need the continuous test."
-        )
-    return categorical_pvalues(obs, act, nxt, layout, test=test, statistic=statistic, correction=correction)
+    chi2 = categorical_pairs == "chi2"
+    if layout.all_categorical and chi2:
+        return categorical_pvalues(obs, act, nxt, layout, test=test, statistic=statistic, correction=correction)
+    cat_state = [j for j, nd in enumerate(layout.state) if nd.is_categorical]
+    use_chi2 = chi2 and bool(cat_state) and all(nd.is_categorical for nd in layout.action)
+    mask = torch.ones(layout.num_state + layout.num_action, layout.num_state, dtype=torch.bool)
+    if use_chi2:
+        cat_rows = cat_state + list(range(layout.num_state, layout.num_state + layout.num_action))
+        mask[torch.tensor(cat_rows)[:, None], torch.tensor(cat_state)[None, :]] = False
+    pvalues = regression_pvalues(obs, act, nxt, layout, test=test, mask=mask, num_features=num_features,
+                                 z_features=z_features, folds=folds, ridge=ridge, bandwidth=bandwidth,
+                                 generator=generator)
+    if use_chi2:
+        # Pairs whose source, target and conditioning set are all categorical keep the chi-square
+        # test: the sub-layout of the categorical state nodes (and all actions) gives the same
+        # conditioning sets as the full layout for those pairs.
+        sub = NodeLayout([layout.state[j] for j in cat_state], layout.action)
+        cols = torch.cat([torch.arange(sl.start, sl.stop) for sl in (layout.state_slices()[j] for j in cat_state)])
+        sub_p = categorical_pvalues(obs[:, cols], act, nxt[:, cols], sub, test=test, statistic=statistic,
+                                    correction=correction)
+        rows = torch.tensor(cat_state + list(range(layout.num_state, layout.num_state + layout.num_action)))
+        pvalues[rows[:, None], torch.tensor(cat_state)[None, :]] = sub_p
+    return pvalues
 
 
 def discover(
@@ -63,6 +95,13 @@ def discover(
     statistic: str = "pearson",
     correction: bool = True,
     min_samples: int = 20,
+    categorical_pairs: str = "chi2",
+    num_features: int = 24,
+    z_features: int = 128,
+    folds: int = 5,
+    ridge: float = 1e-3,
+    bandwidth: float = 1.0,
+    generator: torch.Generator | int | None = None,
 ) -> CausalGraph:
     """Estimates the transition causal graph from a batch of transitions.
 
@@ -81,9 +120,29 @@ def discover(
         statistic (str): ``"pearson"`` chi-square (default) or ``"g"`` (G-test).
         correction (bool): Yates' correction on one-degree-of-freedom tables (scipy's default).
         min_samples (int): fewer transitions than this raise a ``ValueError``.
+        categorical_pairs (str): in a layout with continuous nodes, ``"chi2"`` (default) keeps the
+            chi-square test for the pairs whose source, target and conditioning set are all
+            categorical (possible when every action node is categorical); ``"regression"`` uses the
+            regression test for every pair (also in an all-categorical layout).
+        num_features, z_features, folds, ridge, bandwidth, generator: options of the regression
+            test used for every pair that involves a continuous node
+            (:func:`~torchrl_grader.discovery.regression.regression_pvalues`): random Fourier
+            frequencies of the source (24) and of the conditioning set (128, capped at ``n / 8``),
+            cross-fitting folds (5), ridge penalty (1e-3), feature length scale (1.0), and the
+            seed or ``torch.Generator`` of the random features and folds (default seed 0: the same
+            data give the same graph).
+
+    Tests. All-categorical layouts use the chi-square tests of
+    :mod:`~torchrl_grader.discovery.independence` (unchanged). Any pair that involves a continuous
+    node (source, target or conditioning set) uses the cross-fitted ridge regression test of
+    :mod:`~torchrl_grader.discovery.regression`: categorical nodes enter it as one-hot columns, and
+    a categorical target is regressed as its one-hot vector. The conditioning sets are those of the
+    categorical conditional test: ``(v_t, a_t)`` for state ``u -> v``, ``a_t`` for ``v -> v``, ``v_t``
+    for action ``a -> v``; none with ``test="marginal"``.
 
     Degenerate data never gives NaN: a constant column or an empty stratum contributes no degree
-    of freedom, and a test with none has p-value 1 (no edge).
+    of freedom, and a test with none has p-value 1 (no edge); in the regression test a constant
+    source or target, or a statistic without spread, has p-value 1.
 
     Examples:
         >>> import torch
@@ -104,7 +163,9 @@ def discover(
     if not (isinstance(eta, (int, float)) and 0.0 < float(eta) < 1.0):
         raise ValueError(f"eta must lie in (0, 1), got {eta!r}.")
     pvalues = independence_pvalues(
-        data, layout, test=test, statistic=statistic, correction=correction, min_samples=min_samples
+        data, layout, test=test, statistic=statistic, correction=correction, min_samples=min_samples,
+        categorical_pairs=categorical_pairs, num_features=num_features, z_features=z_features, folds=folds,
+        ridge=ridge, bandwidth=bandwidth, generator=generator,
     )
     graph = CausalGraph(layout, pvalues < eta)
     # Instances of a tied node type share their mechanism: each gets the union of their parent

@@ -1,0 +1,281 @@
+"""Vectorised regression test of conditional independence for continuous and mixed nodes.
+
+The paper tests continuous variables with FCIT (Chalupka et al., 2018: decision trees, held-out
+error with and without the source, one test at a time). This module tests every candidate edge
+``source_t -> target_{t+1}`` at once, with closed-form ridge regression on random Fourier features,
+batched over pairs as ``[pairs, n, features]`` design matrices.
+
+**Conditioning set** (``test="conditional"``, as in the categorical conditional test of
+:mod:`~torchrl_grader.discovery.independence`): state ``u_t -> v_{t+1}`` (``u != v``) given
+``(v_t, a_t)`` (every action node), ``v_t -> v_{t+1}`` given ``a_t``, action ``a_t -> v_{t+1}``
+given ``v_t``. ``test="marginal"`` conditions on nothing.
+
+**Models.** Every input is standardised column-wise (categorical nodes enter as their one-hot
+columns; the target ``Y = v_{t+1}`` of a categorical node is its one-hot vector). With ``D``
+frequencies ``w_k = (w_k^Z, w_k^X)`` and phases ``b_k``:
+
+* restricted model ``Y ~ [1, Z, cos(w_k^Z Z + b_k), sin(w_k^Z Z + b_k)]``;
+* full model: the restricted features plus ``[X, cos(w_k^Z Z + w_k^X X + b_k)]``, which carry the
+  source's main effect and its interactions with the conditioning set.
+
+The joint features reuse the restricted features' ``Z``-frequencies, so their ``Z``-only part lies
+in the restricted span: the full model gains no extra capacity in ``Z`` alone, which would otherwise
+let it "explain" a misfit of the restricted model through any source correlated with ``Z``.
+
+**Statistic.** The samples are split into ``folds`` folds; on each, both models are fitted on the
+other folds (one Gram matrix per pair, fold Grams by subtraction, Cholesky solves in float64) and
+evaluated on the held-out fold: residual ``r_i = y_i - f_R(i)`` and improvement
+``delta_i = f_F(i) - f_R(i)``. The statistic is the studentised mean of ``S_i = <r_i, delta_i>``,
+``T = sqrt(n) mean(S) / sd(S)``, with one-sided p-value ``1 - Phi(T)``.
+
+**Calibration.** The per-sample error difference of the restricted and full models is
+``d_i = |r_i|^2 - |r_i - delta_i|^2 = 2 S_i - |delta_i|^2``. Under independence ``delta`` is fitted
+noise of size ``~ sqrt(features / n)``, so ``mean(d) ~ -E|delta|^2`` is negative by an amount that
+dominates its own standard error: a t-test of ``d`` (FCIT's design) is very conservative and has
+little power (measured: false-positive rate ~0 at ``eta = 0.01``). ``S`` drops the ``|delta|^2``
+term. Given the training folds, ``delta_i`` is a function of ``(x_i, z_i)`` only, so under
+``Y independent of X given Z`` and a well-specified restricted model,
+``E[S_i | training folds, x_i, z_i] = 0`` whatever the noise law and its dependence on ``Z``; the
+self-normalised sum ``T`` is then asymptotically standard normal, and ``sd(S)`` is estimated from the
+same samples, so heteroscedastic noise is accounted for. Under dependence, ``delta`` approximates
+the true improvement ``g`` and ``mean(S) ~ E|g|^2 > 0``. The false-positive rate at ``eta = 0.01``
+and the power are measured by simulation in ``tests/test_discovery_continuous.py`` and
+``benchmarks/discovery_continuous.py``. As for any regression-based test (Shah and Peters, 2020),
+a badly misspecified restricted model can make it anti-conservative when the source is strongly
+correlated with ``Z``: more features (``num_features``) reduce that risk.
+
+Degenerate inputs give defined values: a constant source or target, or a test whose statistic has
+no spread, has p-value 1.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ..graph import NodeLayout
+
+__all__ = ["regression_pvalues", "conditioning_sets"]
+
+
+def conditioning_sets(layout: NodeLayout, test: str = "conditional") -> dict[tuple[int, int], list[int]]:
+    """Source indices (rows of the adjacency) conditioned on for every ``(source, target)`` pair."""
+    m, na = layout.num_state, layout.num_action
+    actions = list(range(m, m + na))
+    out = {}
+    for i in range(m + na):
+        for j in range(m):
+            if test == "marginal":
+                out[i, j] = []
+            elif i >= m:
+                out[i, j] = [j]
+            elif i == j:
+                out[i, j] = actions
+            else:
+                out[i, j] = [j] + actions
+    return out
+
+
+def _standardise(x: torch.Tensor) -> torch.Tensor:
+    """Column z-scores; constant columns become zero (no information, no NaN)."""
+    x = x.to(torch.float64)
+    mean = x.mean(0)
+    std = x.std(0, correction=0)
+    keep = std > 1e-8 * (1.0 + mean.abs())
+    return torch.where(keep, (x - mean) / torch.where(keep, std, torch.ones_like(std)), torch.zeros_like(x))
+
+
+def _check_args(num_features, folds, ridge, bandwidth, chunk_size, n):
+    for name, value, low in (("num_features", num_features, 1), ("folds", folds, 2), ("chunk_size", chunk_size, 1)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"{name} must be an int >= {low}, got {value!r}.")
+    for name, value in (("ridge", ridge), ("bandwidth", bandwidth)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+            raise ValueError(f"{name} must be a positive finite number, got {value!r}.")
+    if n < 2 * folds:
+        raise ValueError(f"The regression test needs at least 2 * folds = {2 * folds} samples, got {n}.")
+
+
+def _generator(generator) -> torch.Generator:
+    if isinstance(generator, torch.Generator):
+        return generator
+    if generator is None:
+        generator = 0
+    if isinstance(generator, bool) or not isinstance(generator, int):
+        raise TypeError(f"generator must be an int seed or a torch.Generator, got {type(generator).__name__}.")
+    return torch.Generator().manual_seed(generator)
+
+
+def regression_pvalues(
+    observation: torch.Tensor,
+    action: torch.Tensor,
+    next_observation: torch.Tensor,
+    layout: NodeLayout,
+    *,
+    test: str = "conditional",
+    mask: torch.Tensor | None = None,
+    num_features: int = 24,
+    z_features: int = 128,
+    folds: int = 5,
+    ridge: float = 1e-3,
+    bandwidth: float = 1.0,
+    generator: torch.Generator | int | None = None,
+    chunk_size: int = 32,
+) -> torch.Tensor:
+    """p-values of "source_t independent of target_{t+1} given the conditioning set" for every pair.
+
+    Works for any mix of node kinds (see the module docstring for the test and its calibration).
+
+    Args:
+        observation, action, next_observation (torch.Tensor): flat ``[n, dim]`` tensors laid out as
+            ``layout`` (categorical nodes as one-hot blocks).
+        layout (NodeLayout): the node layout.
+
+    Keyword Args:
+        test (str): ``"conditional"`` or ``"marginal"``.
+        mask (torch.Tensor, optional): bool ``[M + N, M]``; only these pairs are tested, the others
+            get p-value 1. Default: all pairs.
+        num_features (int): random Fourier frequencies ``D`` per pair. Default 32.
+        folds (int): cross-fitting folds. Default 5.
+        ridge (float): ridge penalty on the mean squared error (features are standardised).
+        bandwidth (float): length scale of the random features in units of the inputs' standard
+            deviation (times the square root of the input dimension).
+        generator (torch.Generator or int, optional): source of the random features and folds; an int
+            is a seed. Default: seed 0, so results are reproducible.
+        chunk_size (int): pairs per batched solve (bounds memory at about
+            ``chunk_size * n * (3 D + widths)`` floats).
+
+    Returns:
+        float64 tensor ``[M + N, M]`` of p-values.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_grader import Node, NodeLayout
+        >>> layout = NodeLayout([Node("x", 1, "continuous"), Node("y", 1, "continuous")],
+        ...                     [Node("a", 1, "continuous")])
+        >>> g = torch.Generator().manual_seed(0)
+        >>> s, a = torch.randn(500, 2, generator=g), torch.randn(500, 1, generator=g)
+        >>> nxt = torch.cat([s[:, :1] + torch.sin(2 * a), 0.5 * s[:, 1:]], -1) + 0.1 * torch.randn(500, 2, generator=g)
+        >>> (regression_pvalues(s, a, nxt, layout) < 0.01).int().tolist()
+        [[1, 0], [0, 1], [1, 0]]
+    """
+    n = observation.shape[0]
+    _check_args(num_features, folds, ridge, bandwidth, chunk_size, n)
+    if test not in ("conditional", "marginal"):
+        raise ValueError(f"Unknown test {test!r}; expected 'conditional' or 'marginal'.")
+    m, na = layout.num_state, layout.num_action
+    if mask is None:
+        mask = torch.ones(m + na, m, dtype=torch.bool)
+    elif tuple(mask.shape) != (m + na, m):
+        raise ValueError(f"mask must have shape {[m + na, m]}, got {list(mask.shape)}.")
+    gen = _generator(generator)
+
+    cur = torch.split(_standardise(observation), [nd.size for nd in layout.state], dim=-1)
+    acts = torch.split(_standardise(action), [nd.size for nd in layout.action], dim=-1) if na else ()
+    nxt = torch.split(_standardise(next_observation), [nd.size for nd in layout.state], dim=-1)
+    sources = list(cur) + list(acts)
+    informative = torch.tensor([bool(b.abs().sum() > 0) for b in sources])
+
+    cond = conditioning_sets(layout, test)
+    pairs = [(i, j) for i, j in torch.nonzero(mask).tolist() if informative[i] and bool(nxt[j].abs().sum() > 0)]
+    pvalues = torch.ones(m + na, m, dtype=torch.float64)
+    if not pairs:
+        return pvalues
+    dx = max(sources[i].shape[1] for i, _ in pairs)
+    dz = max([sum(sources[c].shape[1] for c in cond[p]) for p in pairs] + [1])
+    dy = max(nxt[j].shape[1] for _, j in pairs)
+    d = num_features
+    # The first ``d`` Z-frequencies are shared with the joint features; the restricted model has
+    # ``z_features`` in all (more capacity in Z than the full model adds), at most n / 8 of them.
+    dzf = max(d, min(z_features, n // 8))
+    w_z = torch.randn(dz, dzf, generator=gen, dtype=torch.float64)
+    w_x = torch.randn(dx, d, generator=gen, dtype=torch.float64)
+    phase = torch.rand(dzf, generator=gen, dtype=torch.float64) * 2 * math.pi
+    fold_of = torch.randperm(n, generator=gen) % folds
+    held = [torch.nonzero(fold_of == k).flatten() for k in range(folds)]
+
+    # Pairs with the same conditioning set share the restricted design (one Gram and Cholesky per
+    # fold); only the source's extra columns are per pair.
+    groups: dict[tuple[int, ...], list[tuple[int, int]]] = {}
+    for pair in pairs:
+        groups.setdefault(tuple(cond[pair]), []).append(pair)
+    for cset, members in groups.items():
+        if cset:
+            z = torch.cat([sources[q] for q in cset], -1)
+            proj_z = (z @ w_z[:z.shape[1]]) / (bandwidth * math.sqrt(z.shape[1])) + phase
+            restricted = torch.cat([torch.ones(n, 1, dtype=torch.float64), z, torch.cos(proj_z), torch.sin(proj_z)], -1)
+        else:
+            proj_z = phase.expand(n, dzf)
+            restricted = torch.ones(n, 1, dtype=torch.float64)
+        for start in range(0, len(members), chunk_size):
+            chunk = members[start:start + chunk_size]
+            c = len(chunk)
+            x = torch.zeros(c, n, dx, dtype=torch.float64)
+            y = torch.zeros(c, n, dy, dtype=torch.float64)
+            proj_x = torch.zeros(c, n, d, dtype=torch.float64)
+            for k, (i, j) in enumerate(chunk):
+                src = sources[i]
+                x[k, :, :src.shape[1]] = src
+                proj_x[k] = (src @ w_x[:src.shape[1]]) / (bandwidth * math.sqrt(src.shape[1]))
+                y[k, :, :nxt[j].shape[1]] = nxt[j]
+            extra = torch.cat([x, torch.cos(proj_z[:, :d] + proj_x)], -1)
+            stats = _cross_fitted_pvalues(restricted.float(), extra.float(), y.float(), held, ridge)
+            for k, (i, j) in enumerate(chunk):
+                pvalues[i, j] = stats[k]
+    return pvalues
+
+
+def _cross_fitted_pvalues(a, b, y, held, ridge: float) -> torch.Tensor:
+    """One-sided p-values ``[pairs]`` of the studentised held-out statistic ``<r, delta>``.
+
+    ``a``: shared restricted design ``[n, fa]``; ``b``: per-pair extra columns ``[P, n, fb]``;
+    ``y``: per-pair targets ``[P, n, dy]``. The full model is solved through the Schur complement
+    of the restricted block, so a pair costs ``O(n fa fb)`` rather than ``O(n (fa + fb)^2)``.
+    """
+    p, n, fb = b.shape
+    fa = a.shape[1]
+    f64 = torch.float64
+    aa = (a.T @ a).to(f64)
+    ab = torch.einsum("nf,png->pfg", a, b).to(f64)
+    bb = (b.transpose(1, 2) @ b).to(f64)
+    ay = torch.einsum("nf,pnd->pfd", a, y).to(f64)
+    by = (b.transpose(1, 2) @ y).to(f64)
+    eye_a, eye_b = torch.eye(fa, dtype=f64), torch.eye(fb, dtype=f64)
+    s = torch.zeros(p, n, dtype=f64)
+    for idx in held:
+        ah, bh, yh = a[idx], b[:, idx], y[:, idx]
+        n_train = n - idx.numel()
+        g_aa = (aa - (ah.T @ ah).to(f64)) / n_train + ridge * eye_a
+        g_ab = (ab - torch.einsum("nf,png->pfg", ah, bh).to(f64)) / n_train
+        g_bb = (bb - (bh.transpose(1, 2) @ bh).to(f64)) / n_train + ridge * eye_b
+        c_a = (ay - torch.einsum("nf,pnd->pfd", ah, yh).to(f64)) / n_train
+        c_b = (by - (bh.transpose(1, 2) @ yh).to(f64)) / n_train
+        chol_a = _cholesky(g_aa)
+        beta_r = torch.cholesky_solve(c_a, chol_a.expand(p, fa, fa))
+        gamma = torch.cholesky_solve(g_ab, chol_a.expand(p, fa, fa))
+        schur = g_bb - g_ab.transpose(1, 2) @ gamma
+        beta_b = torch.cholesky_solve(c_b - g_ab.transpose(1, 2) @ beta_r, _cholesky(schur))
+        ah64 = ah.to(f64)
+        # Held-out improvement of the full model: (B - A Gamma) beta_B; residual of the restricted.
+        delta = (bh.to(f64) - ah64 @ gamma) @ beta_b
+        resid = yh.to(f64) - ah64 @ beta_r
+        s[:, idx] = (resid * delta).sum(-1)
+    mean = s.mean(1)
+    sd = s.std(1, correction=1)
+    # A statistic without spread (delta identically 0: nothing to learn from the source) has no
+    # evidence against independence.
+    ok = sd > 1e-12 * (1.0 + mean.abs())
+    # sum_i S_i is a quadratic form in the noise whose pairs (i, l) from different folds enter
+    # twice (delta_i depends on y_l and delta_l on y_i, symmetrically); sum_i S_i^2 counts each
+    # once, so under independence the variance is up to twice its plug-in estimate.
+    t = math.sqrt(n / 2.0) * mean / torch.where(ok, sd, torch.ones_like(sd))
+    pv = torch.special.ndtr(-t)
+    return torch.where(ok & torch.isfinite(pv), pv, torch.ones_like(pv))
+
+
+def _cholesky(g: torch.Tensor) -> torch.Tensor:
+    chol, info = torch.linalg.cholesky_ex(g)
+    if bool((info != 0).any()):  # numerically indefinite: add jitter (ridge > 0 prevents it in exact arithmetic)
+        scale = g.diagonal(dim1=-2, dim2=-1).abs().mean(-1)[..., None, None]
+        chol, _ = torch.linalg.cholesky_ex(g + 1e-6 * (1.0 + scale) * torch.eye(g.shape[-1], dtype=g.dtype))
+    return chol
