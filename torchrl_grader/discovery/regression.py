@@ -116,7 +116,7 @@ def regression_pvalues(
     mask: torch.Tensor | None = None,
     num_features: int = 24,
     z_features: int = 128,
-    folds: int = 5,
+    folds: int = 10,
     ridge: float = 1e-3,
     bandwidth: float = 1.0,
     generator: torch.Generator | int | None = None,
@@ -136,7 +136,8 @@ def regression_pvalues(
         mask (torch.Tensor, optional): bool ``[M + N, M]``; only these pairs are tested, the others
             get p-value 1. Default: all pairs.
         num_features (int): random Fourier frequencies ``D`` per pair. Default 32.
-        folds (int): cross-fitting folds. Default 5.
+        folds (int): cross-fitting folds. Default 10 (more folds: training sets closer to the
+            full data, whose fits are closer to the symmetric case of the calibration argument).
         ridge (float): ridge penalty on the mean squared error (features are standardised).
         bandwidth (float): length scale of the random features in units of the inputs' standard
             deviation (times the square root of the input dimension).
@@ -265,9 +266,9 @@ def _cross_fitted_pvalues(a, b, y, held, ridge: float) -> torch.Tensor:
     # A statistic without spread (delta identically 0: nothing to learn from the source) has no
     # evidence against independence.
     ok = sd > 1e-12 * (1.0 + mean.abs())
-    # sum_i S_i is a quadratic form in the noise whose pairs (i, l) from different folds enter
-    # twice (delta_i depends on y_l and delta_l on y_i, symmetrically); sum_i S_i^2 counts each
-    # once, so under independence the variance is up to twice its plug-in estimate.
+    # Under independence sum_i S_i is a quadratic form in the noise whose pairs (i, l) from
+    # different folds enter twice (delta_i depends on y_l and delta_l on y_i, almost symmetrically),
+    # while sum_i S_i^2 counts each once: the variance is up to twice the plug-in estimate.
     t = math.sqrt(n / 2.0) * mean / torch.where(ok, sd, torch.ones_like(sd))
     pv = torch.special.ndtr(-t)
     return torch.where(ok & torch.isfinite(pv), pv, torch.ones_like(pv))

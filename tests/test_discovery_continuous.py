@@ -1,0 +1,156 @@
+import pytest
+import torch
+from tensordict import TensorDict
+
+from synthetic import random_graph, synthetic_transitions
+from torchrl_grader import CausalGraph, Node, NodeLayout, discover
+from torchrl_grader.discovery import independence_pvalues, regression_pvalues
+
+ETA = 0.01
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    # Many small batched solves: on a shared 2-core machine, intra-op threads mostly contend.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _pvalues(data, layout, **kwargs):
+    return regression_pvalues(data["observation"], data["action"], data["next", "observation"], layout, **kwargs)
+
+
+def _self_and_action_graph(m):
+    """Continuous states whose only parents are themselves and the action: every state u -> v
+    (u != v) is conditionally independent of v' given (v, a), although u, v and a are correlated."""
+    layout = NodeLayout([Node(f"s{i}", 1, "continuous") for i in range(m)], [Node("a", 2, "continuous")])
+    adj = torch.zeros(m + 1, m, dtype=torch.bool)
+    adj[torch.arange(m), torch.arange(m)] = True
+    adj[m] = True
+    return layout, CausalGraph(layout, adj)
+
+
+def test_calibrated_false_positive_rate_and_power():
+    layout, graph = _self_and_action_graph(8)
+    null, alt = [], []
+    for rep in range(40):
+        data = synthetic_transitions(layout, graph, 400, seed=rep, noise=0.5)
+        p = _pvalues(data, layout, generator=rep)
+        null.append(p[~graph.adjacency])
+        alt.append(p[graph.adjacency])
+    null, alt = torch.cat(null), torch.cat(alt)
+    assert null.numel() == 40 * 56
+    fpr = (null < ETA).double().mean().item()
+    assert 0.005 <= fpr <= 0.02, fpr
+    # Under independence the p-values are not piled up at 1 (the naive held-out error test would be).
+    assert 0.02 <= (null < 0.05).double().mean().item() <= 0.08
+    assert (alt < ETA).double().mean().item() >= 0.85
+
+
+def test_naive_error_difference_would_be_conservative():
+    # The design choice the module docstring argues: a t-test of the held-out error difference
+    # finds no false positive at all, i.e. it is far from calibrated; ours has mean ~0 under the null.
+    layout, graph = _self_and_action_graph(6)
+    data = synthetic_transitions(layout, graph, 600, seed=3, noise=0.5)
+    p = _pvalues(data, layout)
+    null = p[~graph.adjacency]
+    assert 0.2 < null.median() < 0.8
+
+
+def test_power_on_weak_dependence():
+    layout = NodeLayout([Node("x", 1, "continuous"), Node("y", 2, "continuous")], [Node("a", 1, "continuous")])
+    g = torch.Generator().manual_seed(0)
+    n = 600
+    s, a = torch.randn(n, 3, generator=g), torch.randn(n, 1, generator=g)
+    x_next = s[:, :1] + 0.5 * torch.sin(2 * a) + torch.randn(n, 1, generator=g)  # weak action effect
+    y_next = s[:, 1:] + 0.4 * s[:, :1] * a + torch.randn(n, 2, generator=g)  # only through an interaction
+    data = TensorDict({"observation": s, "action": a, ("next", "observation"): torch.cat([x_next, y_next], -1)}, [n])
+    p = _pvalues(data, layout)
+    assert p[2, 0] < ETA  # a -> x
+    assert p[0, 1] < ETA  # x -> y, seen only through x * a
+    assert p[1, 0] > ETA  # y -> x is absent
+
+
+def test_recovers_known_mixed_graph():
+    layout = NodeLayout([Node("p", 2, "continuous"), Node("c", 3), Node("q", 1, "continuous"), Node("k", 4)],
+                        [Node("a", 3)])
+    true = random_graph(layout, p_edge=0.3, seed=1)
+    data = synthetic_transitions(layout, true, 2000, seed=0, correlation=0.0)
+    for mode in ("chi2", "regression"):
+        m = discover(data, layout, categorical_pairs=mode).metrics(true)
+        assert m["shd"] <= 1, (mode, m)
+
+
+def test_mixed_layout_with_continuous_action_end_to_end():
+    layout = NodeLayout([Node("p", 2, "continuous"), Node("c", 3), Node("q", 1, "continuous")],
+                        [Node("a", 2, "continuous"), Node("b", 2)])
+    true = random_graph(layout, p_edge=0.35, seed=4)
+    data = synthetic_transitions(layout, true, 1500, seed=1, correlation=0.0)
+    est = discover(data, layout)
+    assert est.layout == layout and est.adjacency.shape == (5, 3)
+    assert est.metrics(true)["shd"] <= 2
+    p = independence_pvalues(data, layout)
+    assert torch.isfinite(p).all() and ((p >= 0) & (p <= 1)).all()
+
+
+def test_all_categorical_layout_unchanged_by_default():
+    from test_discovery import synthetic
+
+    data, layout, _ = synthetic(1000, seed=2, policy_dependent=True)
+    from torchrl_grader.discovery import categorical_pvalues
+
+    ref = categorical_pvalues(data["observation"], data["action"], data["next", "observation"], layout)
+    assert torch.equal(independence_pvalues(data, layout), ref)
+    reg = independence_pvalues(data, layout, categorical_pairs="regression")
+    assert not torch.equal(reg, ref) and torch.isfinite(reg).all()
+
+
+def test_deterministic_by_seed():
+    layout, graph = _self_and_action_graph(3)
+    data = synthetic_transitions(layout, graph, 300, seed=0)
+    p0 = _pvalues(data, layout, generator=7)
+    assert torch.equal(p0, _pvalues(data, layout, generator=7))
+    assert torch.equal(p0, _pvalues(data, layout, generator=torch.Generator().manual_seed(7)))
+    assert not torch.equal(p0, _pvalues(data, layout, generator=8))
+    assert torch.equal(discover(data, layout).adjacency, discover(data, layout).adjacency)
+
+
+def test_degenerate_inputs_give_defined_results():
+    layout = NodeLayout([Node("x", 2, "continuous"), Node("y", 1, "continuous")], [Node("a", 1, "continuous")])
+    n = 40
+    g = torch.Generator().manual_seed(0)
+    obs = torch.cat([torch.zeros(n, 1), torch.randn(n, 2, generator=g)], -1)  # a constant column
+    act = torch.ones(n, 1)  # a constant action
+    nxt = torch.cat([torch.randn(n, 2, generator=g), torch.full((n, 1), 3.0)], -1)  # a constant target
+    data = TensorDict({"observation": obs, "action": act, ("next", "observation"): nxt}, [n])
+    p = independence_pvalues(data, layout)
+    assert torch.isfinite(p).all()
+    assert (p[2] == 1).all() and (p[:, 1] == 1).all()
+    # Fewer samples than features: still defined (ridge), no edge from pure noise.
+    small = TensorDict({"observation": torch.randn(25, 3, generator=g), "action": torch.randn(25, 1, generator=g),
+                        ("next", "observation"): torch.randn(25, 3, generator=g)}, [25])
+    p = independence_pvalues(small, layout, folds=5)
+    assert torch.isfinite(p).all() and ((p >= 0) & (p <= 1)).all()
+    # Exact copies (zero noise) do not break the solves.
+    exact = TensorDict({"observation": obs, "action": torch.randn(n, 1, generator=g),
+                        ("next", "observation"): obs.clone()}, [n])
+    assert torch.isfinite(independence_pvalues(exact, layout, folds=4)).all()
+
+
+def test_bad_arguments():
+    layout, graph = _self_and_action_graph(2)
+    data = synthetic_transitions(layout, graph, 100, seed=0)
+    for kwargs, match in (({"num_features": 0}, "num_features"), ({"folds": 1}, "folds"), ({"ridge": 0.0}, "ridge"),
+                          ({"bandwidth": float("nan")}, "bandwidth"), ({"test": "fcit"}, "Unknown test")):
+        with pytest.raises(ValueError, match=match):
+            _pvalues(data, layout, **kwargs)
+    with pytest.raises(ValueError, match="at least 2 \\* folds"):
+        _pvalues(data[:15], layout, folds=10)
+    with pytest.raises(TypeError, match="generator"):
+        _pvalues(data, layout, generator="seed")
+    with pytest.raises(ValueError, match="mask must have shape"):
+        _pvalues(data, layout, mask=torch.ones(2, 2, dtype=torch.bool))
+    with pytest.raises(ValueError, match="Unknown categorical_pairs"):
+        discover(data, layout, categorical_pairs="fcit")
