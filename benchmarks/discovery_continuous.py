@@ -1,0 +1,117 @@
+"""Speed and SHD of the regression test in ``discover`` against FCIT (the paper's continuous test).
+
+FCIT is a benchmark-only dependency, not a project dependency; it no longer installs with its
+declared requirements, so install it (and scikit-learn, which it imports) with::
+
+    pip install scikit-learn && pip install --no-deps fcit
+
+Both tests get the same data and the same conditioning sets
+(:func:`torchrl_grader.discovery.conditioning_sets`); FCIT runs one pair after the other in this
+process (joblib's sequential backend). An edge is kept when ``p < eta``; FCIT's NaN p-values count
+as "no edge" and are reported. Data: :func:`synthetic.synthetic_transitions` on a random graph over
+a continuous layout (``--layout``), or any saved TensorDict of transitions with its layout and true
+graph (``--data``, a ``torch.save``'d dict with keys ``data``, ``layout`` (``NodeLayout.to_dict``)
+and ``graph`` (``CausalGraph.to_dict``)), e.g. Crash transitions.
+
+    python benchmarks/discovery_continuous.py --transitions 2000 --seeds 3
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import numpy as np
+import torch
+
+from synthetic import random_graph, synthetic_transitions
+from torchrl_grader import CausalGraph, Node, NodeLayout, discover
+from torchrl_grader.discovery import conditioning_sets
+
+
+def _import_fcit():
+    try:
+        import joblib
+        from fcit import fcit
+    except ImportError as err:
+        raise SystemExit(
+            f"This benchmark needs the fcit package ({err}). Install it with:\n"
+            "    pip install scikit-learn && pip install --no-deps fcit"
+        ) from None
+    return fcit, joblib
+
+
+def fcit_graph(data, layout: NodeLayout, eta: float, test: str = "conditional"):
+    """The graph FCIT gives with the same conditioning sets; returns (graph, seconds, NaN count)."""
+    fcit, joblib = _import_fcit()
+    obs, act, nxt = (data[k].reshape(-1, data[k].shape[-1]).double().numpy()
+                     for k in ("observation", "action", ("next", "observation")))
+    sl = layout.state_slices() + [slice(layout.state_dim + s.start, layout.state_dim + s.stop) for s in layout.action_slices()]
+    src = np.concatenate([obs, act], -1)
+    cond = conditioning_sets(layout, test)
+    m = layout.num_state
+    adj = torch.zeros(m + layout.num_action, m, dtype=torch.bool)
+    nans = 0
+    start = time.perf_counter()
+    with joblib.parallel_config(backend="sequential"):
+        for (i, j), zs in cond.items():
+            x, y = src[:, sl[i]], nxt[:, layout.state_slices()[j]]
+            z = np.concatenate([src[:, sl[q]] for q in zs], -1) if zs else None
+            p = fcit.test(x, y, z)
+            if p is None or math.isnan(p):
+                nans += 1
+            else:
+                adj[i, j] = bool(p < eta)
+    return CausalGraph(layout, adj), time.perf_counter() - start, nans
+
+
+def _layout(spec: str) -> NodeLayout:
+    """``"s:1,2,1,2;a:2"``: continuous state nodes of those sizes, then continuous action nodes."""
+    parts = dict(p.split(":") for p in spec.split(";"))
+    state = [Node(f"s{i}", int(k), "continuous") for i, k in enumerate(parts["s"].split(","))]
+    action = [Node(f"a{i}", int(k), "continuous") for i, k in enumerate(parts.get("a", "").split(",")) if k]
+    return NodeLayout(state, action)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--layout", default="s:1,2,1,2,1;a:2", help="continuous layout of the synthetic data")
+    p.add_argument("--transitions", type=int, default=2000)
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--p-edge", type=float, default=0.3)
+    p.add_argument("--correlation", type=float, default=0.0, help="state correlation of the synthetic data")
+    p.add_argument("--eta", type=float, default=0.01)
+    p.add_argument("--data", default=None, help="a saved dict {data, layout, graph} instead of synthetic data")
+    args = p.parse_args()
+    _import_fcit()
+    runs = []
+    if args.data:
+        saved = torch.load(args.data, weights_only=False)
+        layout = NodeLayout.from_dict(saved["layout"])
+        runs.append((saved["data"], layout, CausalGraph.from_dict(saved["graph"])))
+    else:
+        layout = _layout(args.layout)
+        for seed in range(args.seeds):
+            true = random_graph(layout, p_edge=args.p_edge, seed=seed)
+            runs.append((synthetic_transitions(layout, true, args.transitions, seed=seed, correlation=args.correlation),
+                         layout, true))
+    pairs = (layout.num_state + layout.num_action) * layout.num_state
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {layout!r}; {runs[0][0].numel()} transitions, "
+          f"{pairs} candidate edges, eta={args.eta}, {len(runs)} data sets")
+    print(f"{'set':>3s} {'true':>5s} {'ours s':>8s} {'fcit s':>8s} {'ratio':>7s} {'SHD ours':>9s} {'SHD fcit':>9s} {'fcit NaN':>8s}")
+    totals = np.zeros(4)
+    for k, (data, lay, true) in enumerate(runs):
+        discover(data, lay, eta=args.eta)  # warm-up
+        t = time.perf_counter()
+        ours = discover(data, lay, eta=args.eta)
+        t_ours = time.perf_counter() - t
+        theirs, t_fcit, nans = fcit_graph(data, lay, args.eta)
+        s_ours, s_fcit = ours.metrics(true)["shd"], theirs.metrics(true)["shd"]
+        totals += (t_ours, t_fcit, s_ours, s_fcit)
+        print(f"{k:3d} {true.num_edges:5d} {t_ours:8.3f} {t_fcit:8.2f} {t_fcit / t_ours:6.0f}x {s_ours:9d} {s_fcit:9d} {nans:8d}")
+    print(f"total: ours {totals[0]:.2f} s, fcit {totals[1]:.1f} s, speed ratio {totals[1] / totals[0]:.0f}x; "
+          f"mean SHD ours {totals[2] / len(runs):.2f}, fcit {totals[3] / len(runs):.2f}")
+
+
+if __name__ == "__main__":
+    main()
