@@ -12,6 +12,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 MODULES = [
     "torchrl_grader.graph",
     "torchrl_grader.discovery",
+    "torchrl_grader.discovery.regression",
     "torchrl_grader.modules.world_model",
     "torchrl_grader.modules.planners",
     "torchrl_grader.objectives.world_model_loss",
