@@ -98,3 +98,18 @@ def test_tiny_runs_on_stack_and_unlock(tmp_path, experiment, setting):
     assert 0.0 <= summary["success_rate"] <= 1.0 and summary["env_steps"] >= 8
     assert json.loads((tmp_path / "true_graph.json").read_text())  # the env's derived graph
     assert (tmp_path / "graph.png").stat().st_size > 0
+
+
+def test_tiny_run_on_crash_discovers_a_mixed_graph(tmp_path):
+    """Crash: continuous state and action nodes, the regression independence test in the discovery
+    hook, random shooting in the Bounded action box."""
+    summary = load_recipe().train(config([
+        "+experiment=crash", "env.setting=C", "train_episodes=2", "discovery.every_episodes=1",
+        "planner.horizon=2", "planner.num_candidates=8", "model.hidden_size=8", "model.epochs=1",
+        "eval.every_episodes=100", "eval.episodes=1", "eval.final_episodes=1", "progress_bar=false",
+        "logger.wandb=false", f"run_dir={tmp_path}"]))
+    assert summary["env"] == "Crash-C" and summary["env_steps"] == 60
+    graph = json.loads((tmp_path / "graph.json").read_text())
+    true = json.loads((tmp_path / "true_graph.json").read_text())
+    assert graph != true and 0 < summary["shd"]  # estimated from 60 transitions, not copied
+    assert summary["recall"] > 0
