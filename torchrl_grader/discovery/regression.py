@@ -135,7 +135,10 @@ def regression_pvalues(
         test (str): ``"conditional"`` or ``"marginal"``.
         mask (torch.Tensor, optional): bool ``[M + N, M]``; only these pairs are tested, the others
             get p-value 1. Default: all pairs.
-        num_features (int): random Fourier frequencies ``D`` per pair. Default 32.
+        num_features (int): random Fourier frequencies ``D`` of the joint (source, conditioning set)
+            features per pair. Default 24.
+        z_features (int): random Fourier frequencies of the restricted model (conditioning set
+            only), at most ``n // 16`` and at least ``num_features``. Default 128.
         folds (int): cross-fitting folds. Default 10 (more folds: training sets closer to the
             full data, whose fits are closer to the symmetric case of the calibration argument).
         ridge (float): ridge penalty on the mean squared error (features are standardised).
@@ -187,8 +190,12 @@ def regression_pvalues(
     dy = max(nxt[j].shape[1] for _, j in pairs)
     d = num_features
     # The first ``d`` Z-frequencies are shared with the joint features; the restricted model has
-    # ``z_features`` in all (more capacity in Z than the full model adds), at most n / 8 of them.
-    dzf = max(d, min(z_features, n // 8))
+    # ``z_features`` in all (more capacity in Z than the full model adds), at most n / 16 of them.
+    # Calibration depends on this ratio (simulation of ``test_calibrated_false_positive_rate_and_power``'s
+    # scenario, false-positive rate at eta = 0.01): n / 16 gave 0.98 % / 0.63 % / 0.71 % at
+    # n = 400 / 1000 / 2000; n / 8 gave 0.67 % / 0.27 % (too conservative) / 0.71 %; a fixed 64 gave
+    # 3.6 % at n = 2000 (a restricted model too small for the data: anti-conservative).
+    dzf = max(d, min(z_features, n // 16))
     w_z = torch.randn(dz, dzf, generator=gen, dtype=torch.float64)
     w_x = torch.randn(dx, d, generator=gen, dtype=torch.float64)
     phase = torch.rand(dzf, generator=gen, dtype=torch.float64) * 2 * math.pi
@@ -252,8 +259,13 @@ def _cross_fitted_pvalues(a, b, y, held, ridge: float) -> torch.Tensor:
         c_a = (ay - torch.einsum("nf,pnd->pfd", ah, yh).to(f64)) / n_train
         c_b = (by - (bh.transpose(1, 2) @ yh).to(f64)) / n_train
         chol_a = _cholesky(g_aa)
-        beta_r = torch.cholesky_solve(c_a, chol_a.expand(p, fa, fa))
-        gamma = torch.cholesky_solve(g_ab, chol_a.expand(p, fa, fa))
+        # One solve against the shared restricted factor for every pair's right-hand sides
+        # (a single wide triangular solve is far cheaper than ``p`` batched narrow ones).
+        dy = c_a.shape[-1]
+        rhs = torch.cat([c_a.permute(1, 0, 2).reshape(fa, p * dy), g_ab.permute(1, 0, 2).reshape(fa, p * fb)], 1)
+        sol = torch.cholesky_solve(rhs, chol_a)
+        beta_r = sol[:, :p * dy].reshape(fa, p, dy).permute(1, 0, 2)
+        gamma = sol[:, p * dy:].reshape(fa, p, fb).permute(1, 0, 2)
         schur = g_bb - g_ab.transpose(1, 2) @ gamma
         beta_b = torch.cholesky_solve(c_b - g_ab.transpose(1, 2) @ beta_r, _cholesky(schur))
         ah64 = ah.to(f64)
