@@ -51,21 +51,23 @@ def main():
     p.add_argument("--eta", type=float, default=0.01)
     args = p.parse_args()
     print(f"Chemistry, {args.objects} objects, {args.transitions} transitions, eta={args.eta}, mean SHD (FP/FN) over {args.seeds} seeds")
-    print(f"{'graph':10s} {'policy':7s} {'true edges':>10s} {'marginal':>16s} {'conditional':>16s}")
+    tests = {"marginal": dict(test="marginal"), "conditional": dict(test="conditional"),
+             "cond.+screening": dict(test="conditional", screening=True)}
+    print(f"{'graph':10s} {'policy':7s} {'true edges':>10s} " + " ".join(f"{t:>16s}" for t in tests))
     for graph in ("chain", "collider", "jungle", "full"):
         env = grader_envs.ChemistryEnv(num_objects=args.objects, graph=graph)
         for policy in ("random", "goal"):
-            res = {"marginal": [], "conditional": []}
+            res = {t: [] for t in tests}
             for seed in range(args.seeds):
                 data = collect(env, args.transitions, policy, np.random.default_rng(seed))
                 for test in res:
-                    m = discover(data, env.node_layout, eta=args.eta, test=test).metrics(env.true_graph)
+                    m = discover(data, env.node_layout, eta=args.eta, **tests[test]).metrics(env.true_graph)
                     res[test].append((m["shd"], m["fp"], m["fn"]))
             cells = []
-            for test in ("marginal", "conditional"):
+            for test in tests:
                 a = np.array(res[test], dtype=float).mean(0)
                 cells.append(f"{a[0]:6.1f} ({a[1]:.1f}/{a[2]:.1f})")
-            print(f"{graph:10s} {policy:7s} {env.true_graph.num_edges:10d} {cells[0]:>16s} {cells[1]:>16s}")
+            print(f"{graph:10s} {policy:7s} {env.true_graph.num_edges:10d} " + " ".join(f"{c:>16s}" for c in cells))
 
 
 if __name__ == "__main__":

@@ -92,3 +92,74 @@ def test_bad_input_errors():
         discover(data, layout, test="fcit")
     with pytest.raises(KeyError, match="needs the key"):
         discover(data.exclude("action"), layout)
+
+
+def _proxy_data(n=3000, copy_noise=0.1, seed=0):
+    """w -> v' is a true edge; u is a noisy copy of w (a proxy, no edge); the action only moves x."""
+    g = torch.Generator().manual_seed(seed)
+    k = 3
+    w = torch.randint(k, (n,), generator=g)
+    flip = torch.rand(n, generator=g) < copy_noise
+    u = torch.where(flip, torch.randint(k, (n,), generator=g), w)
+    v = torch.randint(k, (n,), generator=g)
+    x = torch.randint(k, (n,), generator=g)
+    a = torch.randint(2, (n,), generator=g)
+    v_next = torch.where(torch.rand(n, generator=g) < 0.8, (v + w) % k, v)
+    x_next = (x + a) % k
+    oh = lambda c, size=k: torch.nn.functional.one_hot(c, size).float()
+    layout = NodeLayout([Node("u", k), Node("w", k), Node("v", k), Node("x", k)], [Node("a", 2)])
+    data = TensorDict({
+        "observation": torch.cat([oh(u), oh(w), oh(v), oh(x)], -1), "action": oh(a, 2),
+        ("next", "observation"): torch.cat([oh(u), oh(w), oh(v_next), oh(x_next)], -1),
+    }, [n])
+    return layout, data
+
+
+def test_screening_removes_a_proxy_of_a_true_parent():
+    layout, data = _proxy_data()
+    plain = discover(data, layout)
+    screened = discover(data, layout, screening=True)
+    assert ("u", "v") in plain.edges()  # the first-level test cannot tell a proxy from the parent
+    assert ("u", "v") not in screened.edges() and ("w", "v") in screened.edges()
+    assert set(screened.edges()) == set(plain.edges()) - {("u", "v")}
+
+
+def test_screening_keeps_both_of_two_equivalent_parents():
+    """An exact copy carries the same information as the parent: no test can choose, both stay."""
+    layout, data = _proxy_data(copy_noise=0.0)
+    screened = discover(data, layout, screening=True)
+    assert {("u", "v"), ("w", "v")} <= set(screened.edges())
+
+
+def test_screening_on_stack_halves_the_false_positives_without_new_misses():
+    import grader_envs
+
+    env = grader_envs.StackEnv(setting="I", split="train")
+    rng = np.random.default_rng(0)
+    obs, act, nxt, ep = [], [], [], 0
+    while len(obs) < 1500:
+        o, _ = env.reset(seed=ep)
+        ep += 1
+        for _ in range(env.max_steps):
+            a = rng.integers(env.action_space.nvec)
+            o2, _, term, trunc, _ = env.step(a)
+            obs.append(o["observation"])
+            act.append(np.concatenate([np.eye(k)[x] for k, x in zip(env.action_space.nvec, a)]))
+            nxt.append(o2["observation"])
+            o = o2
+            if term or trunc:
+                break
+    t = lambda x: torch.tensor(np.array(x), dtype=torch.float32)
+    data = TensorDict({"observation": t(obs), "action": t(act), ("next", "observation"): t(nxt)}, [len(obs)])
+    plain = discover(data, env.node_layout).metrics(env.true_graph)
+    screened = discover(data, env.node_layout, screening=True).metrics(env.true_graph)
+    assert screened["fp"] <= 0.6 * plain["fp"] and plain["fp"] >= 10
+    assert screened["fn"] == plain["fn"]
+
+
+def test_screening_needs_a_categorical_layout():
+    layout = NodeLayout([Node("x", 1, "continuous")], [Node("a", 2)])
+    data = TensorDict({"observation": torch.randn(50, 1), "action": torch.eye(2)[torch.randint(2, (50,))],
+                       ("next", "observation"): torch.randn(50, 1)}, [50])
+    with pytest.raises(ValueError, match="screening"):
+        discover(data, layout, screening=True)

@@ -7,7 +7,7 @@ from ..graph import CausalGraph, NodeLayout
 import torch
 
 from ..graph import Node
-from .independence import STATISTICS, TESTS, categorical_pvalues
+from .independence import STATISTICS, TESTS, categorical_pvalues, screen_state_parents
 from .regression import conditioning_sets, regression_pvalues
 
 __all__ = ["discover", "independence_pvalues", "categorical_pvalues", "regression_pvalues", "conditioning_sets",
@@ -102,6 +102,7 @@ def discover(
     ridge: float = 1e-3,
     bandwidth: float = 1.0,
     generator: torch.Generator | int | None = None,
+    screening: bool = False,
 ) -> CausalGraph:
     """Estimates the transition causal graph from a batch of transitions.
 
@@ -127,10 +128,14 @@ def discover(
         num_features, z_features, folds, ridge, bandwidth, generator: options of the regression
             test used for every pair that involves a continuous node
             (:func:`~torchrl_grader.discovery.regression.regression_pvalues`): random Fourier
-            frequencies of the source (24) and of the conditioning set (128, capped at ``n / 8``),
+            frequencies of the source (24) and of the conditioning set (128, capped at ``n / 16``),
             cross-fitting folds (10), ridge penalty (1e-3), feature length scale (1.0), and the
             seed or ``torch.Generator`` of the random features and folds (default seed 0: the same
             data give the same graph).
+        screening (bool): after the first-level test, remove a state edge ``u -> v`` that another
+            kept state parent ``w`` of ``v`` screens off (PC's order-1 step, see
+            :func:`~torchrl_grader.discovery.independence.screen_state_parents`; all-categorical
+            layouts). Default False.
 
     Tests. All-categorical layouts use the chi-square tests of
     :mod:`~torchrl_grader.discovery.independence` (unchanged). Any pair that involves a continuous
@@ -167,7 +172,14 @@ def discover(
         categorical_pairs=categorical_pairs, num_features=num_features, z_features=z_features, folds=folds,
         ridge=ridge, bandwidth=bandwidth, generator=generator,
     )
-    graph = CausalGraph(layout, pvalues < eta)
+    keep = pvalues < eta
+    if screening:
+        if not layout.all_categorical:
+            raise ValueError("screening=True needs an all-categorical layout (stratified chi-square tests).")
+        obs, act, nxt = (data.get(k).reshape(-1, data.get(k).shape[-1]).cpu()
+                         for k in ("observation", "action", ("next", "observation")))
+        keep = screen_state_parents(obs, act, nxt, layout, keep, eta=eta, statistic=statistic)
+    graph = CausalGraph(layout, keep)
     # Instances of a tied node type share their mechanism: each gets the union of their parent
     # sets (an object absent from the data, e.g. a second door, inherits the first one's).
     return graph.tied() if layout.tied else graph

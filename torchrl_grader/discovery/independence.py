@@ -208,3 +208,56 @@ def _conditional_pvalues(observation, action, next_observation, layout, statisti
         stat, dof = _stratified(act[:, k:k + 1].expand(n, m), nxt, cur, node.size, kt, statistic, False)
         out_stat[m + k], out_dof[m + k] = stat, dof
     return _pvalue(out_stat, out_dof)
+
+
+def screen_state_parents(observation, action, next_observation, layout, keep: torch.Tensor, *, eta: float,
+                         statistic: str = "pearson", max_pairs: int = 4096) -> torch.Tensor:
+    """Order-1 screening of state parents (the PC algorithm's second level), vectorised.
+
+    For every kept state edge ``u -> v`` (``u != v``) and every other kept state parent ``w`` of
+    ``v``, tests ``u_t`` against ``v_{t+1}`` given ``(v_t, a_t, w_t)``. The edge is removed when some
+    ``w`` screens it off (p-value ``>= eta``) while ``w`` itself stays dependent given ``u``
+    (p-value ``< eta``): ``u`` then only stood in for ``w`` (a node correlated with a true parent).
+    When ``u`` and ``w`` screen each other off, they carry the same information about ``v``'s next
+    value (e.g. a slot's colour and shape are empty together) and no observational test can tell
+    which one is the parent: both are kept.
+
+    Args:
+        keep (torch.Tensor): bool ``[M + N, M]``, the edges kept by the first-level test.
+
+    Returns:
+        the screened adjacency (a new tensor); action edges and self edges are unchanged.
+    """
+    m = layout.num_state
+    cur = _codes(observation, layout.state)
+    nxt = _codes(next_observation, layout.state)
+    n = cur.shape[0]
+    kt = max(node.size for node in layout.state)
+    joint = torch.zeros(n, dtype=torch.long)
+    if layout.num_action:
+        act = _codes(action, layout.action)
+        for k, node in enumerate(layout.action):
+            joint = joint * node.size + act[:, k]
+    state = keep[:m].clone()
+    state.fill_diagonal_(False)
+    # Triples (u, v, w): u and w distinct kept state parents of v, neither of them v.
+    both = state[:, None, :] & state[None, :, :]  # [u, w, v]
+    both &= ~torch.eye(m, dtype=torch.bool)[:, :, None]
+    u_idx, w_idx, v_idx = torch.nonzero(both, as_tuple=True)
+    out = keep.clone()
+    if u_idx.numel() == 0:
+        return out
+    a_card = int(joint.max()) + 1
+    pvals = torch.empty(u_idx.numel(), dtype=torch.float64)
+    for start in range(0, u_idx.numel(), max_pairs):
+        sl = slice(start, start + max_pairs)
+        u, w, v = u_idx[sl], w_idx[sl], v_idx[sl]
+        z = (cur[:, v] * a_card + joint[:, None]) * kt + cur[:, w]
+        stat, dof = _stratified(cur[:, u], nxt[:, v], z, kt, kt, statistic, False)
+        pvals[sl] = _pvalue(stat, dof)
+    table = torch.ones(m, m, m, dtype=torch.float64)  # [u, w, v]: p of u given w
+    table[u_idx, w_idx, v_idx] = pvals
+    screened = (table >= eta) & (table.transpose(0, 1) < eta) & both  # w screens u off, not vice versa
+    remove = screened.any(1)  # [u, v]
+    out[:m] &= ~remove
+    return out

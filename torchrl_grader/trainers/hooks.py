@@ -44,6 +44,8 @@ class CausalDiscoveryHook(TrainerHookBase):
         done_key (NestedKey): key counting finished episodes. Default ``("next", "done")``.
         on_discovery (callable, optional): called as ``on_discovery(graph, metrics)`` after each
             discovery (e.g. to save a picture).
+        screening (bool): PC's order-1 screening of state parents after the first-level test
+            (see :func:`~torchrl_grader.discovery.discover`). Default False.
 
     Examples:
         >>> import torch
@@ -77,6 +79,7 @@ class CausalDiscoveryHook(TrainerHookBase):
         true_graph: CausalGraph | None = None,
         done_key: NestedKey = ("next", "done"),
         on_discovery: Callable[[CausalGraph, dict], None] | None = None,
+        screening: bool = False,
     ):
         if every_episodes < 1:
             raise ValueError(f"every_episodes must be >= 1, got {every_episodes}.")
@@ -90,6 +93,7 @@ class CausalDiscoveryHook(TrainerHookBase):
         self.window = window
         self.eta = eta
         self.test = test
+        self.screening = screening
         self.min_samples = min_samples
         self.true_graph = true_graph
         self.done_key = done_key
@@ -112,7 +116,8 @@ class CausalDiscoveryHook(TrainerHookBase):
     def run_discovery(self) -> dict[str, float]:
         """Runs discovery now, updates the graph in place and returns the metrics."""
         data = self.recent()
-        estimate = discover(data, self.graph.layout, eta=self.eta, test=self.test, min_samples=self.min_samples)
+        estimate = discover(data, self.graph.layout, eta=self.eta, test=self.test, min_samples=self.min_samples,
+                            screening=self.screening)
         self.graph.update_(estimate)
         self.num_discoveries += 1
         metrics: dict[str, float] = {"graph_edges": float(self.graph.num_edges), "discovery_samples": float(data.numel())}

@@ -3,4 +3,5 @@ window: 4000          # most recent transitions used by each discovery
 eta: 0.01
 test: conditional     # conditional | marginal (the paper's)
 min_samples: 20
+screening: false      # PC order-1 screening of state parents (see README, Discovery)
 offline_episodes: 100 # random-policy episodes for graph_mode=offline
