@@ -149,7 +149,8 @@ def train(cfg: DictConfig) -> dict:
         if cfg.graph_mode == "offline":
             data = random_episodes_data(train_env, cfg.discovery.offline_episodes, max_steps)
             graph.update_(discover(data, layout, eta=cfg.discovery.eta, test=cfg.discovery.test,
-                                   min_samples=cfg.discovery.min_samples, screening=cfg.discovery.screening))
+                                   min_samples=cfg.discovery.min_samples, screening=cfg.discovery.screening,
+                                   min_informative=cfg.discovery.min_informative))
             log.info("offline graph from %d random transitions: %d edges", data.numel(), graph.num_edges)
         history, env_steps = run_training(cfg, train_env, test_env, world_model, planner, graph, true_graph, logger, device)
         test_policy = planner
@@ -201,6 +202,7 @@ def run_training(cfg, train_env, test_env, world_model, planner, graph, true_gra
             buffer, graph, every_episodes=cfg.discovery.every_episodes, window=cfg.discovery.window,
             eta=cfg.discovery.eta, test=cfg.discovery.test, min_samples=cfg.discovery.min_samples,
             true_graph=true_graph, screening=cfg.discovery.screening,
+            min_informative=cfg.discovery.min_informative,
         )
         discovery.register(trainer)
 

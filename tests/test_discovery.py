@@ -163,3 +163,28 @@ def test_screening_needs_a_categorical_layout():
                        ("next", "observation"): torch.randn(50, 1)}, [50])
     with pytest.raises(ValueError, match="screening"):
         discover(data, layout, screening=True)
+
+
+def test_min_informative_keeps_the_causes_of_a_rare_event():
+    """A door that opened 3 times in 2000 transitions: the test cannot show its causes yet, and
+    min_informative keeps them; edges the data do test are decided as before."""
+    g = torch.Generator().manual_seed(0)
+    n, k = 2000, 3
+    key = torch.randint(k, (n,), generator=g)
+    door = torch.zeros(n, dtype=torch.long)
+    a = torch.randint(2, (n,), generator=g)
+    x = torch.randint(k, (n,), generator=g)
+    opens = (key == 2) & (a == 1) & (torch.arange(n) % 200 == 0)  # 3 of the 2000 rows
+    oh = lambda c, size=k: torch.nn.functional.one_hot(c, size).float()
+    layout = NodeLayout([Node("key", k), Node("door", 2), Node("x", k)], [Node("a", 2)])
+    data = TensorDict({
+        "observation": torch.cat([oh(key), oh(door, 2), oh(x)], -1), "action": oh(a, 2),
+        ("next", "observation"): torch.cat([oh(key), oh(opens.long(), 2), oh((x + a) % k)], -1),
+    }, [n])
+    assert 0 < int(opens.sum()) <= 5
+    plain = set(discover(data, layout).edges())
+    kept = set(discover(data, layout, min_informative=50).edges())
+    assert ("key", "door") not in plain and ("key", "door") in kept and ("a", "door") in kept
+    assert {e for e in kept if e[1] != "door"} == {e for e in plain if e[1] != "door"}
+    with pytest.raises(ValueError, match="min_informative"):
+        discover(data, layout, min_informative=-1)

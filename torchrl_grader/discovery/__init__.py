@@ -7,7 +7,7 @@ from ..graph import CausalGraph, NodeLayout
 import torch
 
 from ..graph import Node
-from .independence import STATISTICS, TESTS, categorical_pvalues, screen_state_parents
+from .independence import STATISTICS, TESTS, categorical_pvalues, informative_counts, screen_state_parents
 from .regression import conditioning_sets, regression_pvalues
 
 __all__ = ["discover", "independence_pvalues", "categorical_pvalues", "regression_pvalues", "conditioning_sets",
@@ -103,6 +103,7 @@ def discover(
     bandwidth: float = 1.0,
     generator: torch.Generator | int | None = None,
     screening: bool = False,
+    min_informative: int = 0,
 ) -> CausalGraph:
     """Estimates the transition causal graph from a batch of transitions.
 
@@ -136,6 +137,12 @@ def discover(
             kept state parent ``w`` of ``v`` screens off (PC's order-1 step, see
             :func:`~torchrl_grader.discovery.independence.screen_state_parents`; all-categorical
             layouts). Default False.
+        min_informative (int): keep an edge whose conditional test has seen at least one but fewer
+            than this many *events* (samples whose target's next value is not the one its stratum
+            usually gives, :func:`~torchrl_grader.discovery.independence.informative_counts`): a
+            rare event, e.g. a door that has opened twice, whose causes no test can show yet.
+            Targets without any event keep the usual rule. 0 (default) drops every edge without
+            significant dependence (the paper's rule).
 
     Tests. All-categorical layouts use the chi-square tests of
     :mod:`~torchrl_grader.discovery.independence` (unchanged). Any pair that involves a continuous
@@ -173,12 +180,20 @@ def discover(
         ridge=ridge, bandwidth=bandwidth, generator=generator,
     )
     keep = pvalues < eta
-    if screening:
-        if not layout.all_categorical:
-            raise ValueError("screening=True needs an all-categorical layout (stratified chi-square tests).")
+    if not isinstance(min_informative, int) or isinstance(min_informative, bool) or min_informative < 0:
+        raise ValueError(f"min_informative must be an int >= 0, got {min_informative!r}.")
+    if screening or min_informative:
+        if not layout.all_categorical or test != "conditional":
+            raise ValueError("screening and min_informative need an all-categorical layout and test='conditional'.")
         obs, act, nxt = (data.get(k).reshape(-1, data.get(k).shape[-1]).cpu()
                          for k in ("observation", "action", ("next", "observation")))
-        keep = screen_state_parents(obs, act, nxt, layout, keep, eta=eta, statistic=statistic)
+        if screening:
+            keep = screen_state_parents(obs, act, nxt, layout, keep, eta=eta, statistic=statistic)
+        if min_informative:
+            # Too little evidence either way: keep the edge (a rare event, e.g. a door that opened
+            # twice, must not lose its causes before the data can show them).
+            events = informative_counts(obs, act, nxt, layout)
+            keep = keep | ((events > 0) & (events < min_informative))
     graph = CausalGraph(layout, keep)
     # Instances of a tied node type share their mechanism: each gets the union of their parent
     # sets (an object absent from the data, e.g. a second door, inherits the first one's).

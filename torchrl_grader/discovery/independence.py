@@ -261,3 +261,40 @@ def screen_state_parents(observation, action, next_observation, layout, keep: to
     remove = screened.any(1)  # [u, v]
     out[:m] &= ~remove
     return out
+
+
+def informative_counts(observation, action, next_observation, layout) -> torch.Tensor:
+    """Evidence ``[M + N, M]`` that the conditional test of each pair can learn from.
+
+    Within a stratum of the conditional test (``(v_t, a_t)`` for a state source ``u != v``,
+    ``a_t`` for ``v`` itself, ``v_t`` for an action source), the samples whose next value of the
+    target differs from the stratum's most common one are the *events* that a source could
+    explain; this counts them over the strata. 0: the target never does anything its stratum does
+    not already fix (nothing to explain). A handful: a rare event (a door that opened twice) that
+    no test can attribute yet.
+    """
+    m, na = layout.num_state, layout.num_action
+    cur = _codes(observation, layout.state)
+    nxt = _codes(next_observation, layout.state)
+    n = cur.shape[0]
+    kt = max(node.size for node in layout.state)
+    joint = torch.zeros(n, dtype=torch.long)
+    if na:
+        act = _codes(action, layout.action)
+        for k, node in enumerate(layout.action):
+            joint = joint * node.size + act[:, k]
+    a_card = int(joint.max()) + 1
+
+    def events(z: torch.Tensor) -> torch.Tensor:
+        """[M] samples off their stratum's mode, strata ``z`` ``[n, M]``."""
+        zmax = int(z.max()) + 1
+        key = torch.arange(m) * zmax + z  # [n, M]
+        counts = torch.bincount((key * kt + nxt).flatten(), minlength=m * zmax * kt).view(m, zmax, kt)
+        return (counts.sum(-1) - counts.amax(-1)).sum(-1)
+
+    out = torch.zeros(m + na, m, dtype=torch.long)
+    out[:m] = events(cur * a_card + joint[:, None])[None, :]  # u -> v given (v, a)
+    diag = torch.arange(m)
+    out[diag, diag] = events(joint[:, None].expand(n, m))  # v -> v given a
+    out[m:] = events(cur)[None, :]  # a -> v given v
+    return out

@@ -46,6 +46,8 @@ class CausalDiscoveryHook(TrainerHookBase):
             discovery (e.g. to save a picture).
         screening (bool): PC's order-1 screening of state parents after the first-level test
             (see :func:`~torchrl_grader.discovery.discover`). Default False.
+        min_informative (int): keep edges whose test saw a rare event only (see
+            :func:`~torchrl_grader.discovery.discover`). Default 0.
 
     Examples:
         >>> import torch
@@ -80,6 +82,7 @@ class CausalDiscoveryHook(TrainerHookBase):
         done_key: NestedKey = ("next", "done"),
         on_discovery: Callable[[CausalGraph, dict], None] | None = None,
         screening: bool = False,
+        min_informative: int = 0,
     ):
         if every_episodes < 1:
             raise ValueError(f"every_episodes must be >= 1, got {every_episodes}.")
@@ -94,6 +97,7 @@ class CausalDiscoveryHook(TrainerHookBase):
         self.eta = eta
         self.test = test
         self.screening = screening
+        self.min_informative = min_informative
         self.min_samples = min_samples
         self.true_graph = true_graph
         self.done_key = done_key
@@ -117,7 +121,7 @@ class CausalDiscoveryHook(TrainerHookBase):
         """Runs discovery now, updates the graph in place and returns the metrics."""
         data = self.recent()
         estimate = discover(data, self.graph.layout, eta=self.eta, test=self.test, min_samples=self.min_samples,
-                            screening=self.screening)
+                            screening=self.screening, min_informative=self.min_informative)
         self.graph.update_(estimate)
         self.num_discoveries += 1
         metrics: dict[str, float] = {"graph_edges": float(self.graph.num_edges), "discovery_samples": float(data.numel())}
