@@ -20,3 +20,8 @@ planner:
   num_candidates: 500
   gamma: 0.99
   epsilon: 0.4
+discovery:
+  # PC order-1 screening (README, "Discovery"): a slot's colour and shape are empty together, and
+  # lower slots stand in for the one below; screening halves the false positives (5 seeds: SHD
+  # 13.8 vs 30 on Stack-I) at equal or better success.
+  screening: true
