@@ -314,3 +314,40 @@ def test_tied_continuous_nodes_keep_their_own_values():
         assert not torch.allclose(out[:, 0], out[:, 1])
         torch.testing.assert_close(swapped[:, 0], out[:, 1], atol=1e-6, rtol=0)
         torch.testing.assert_close(swapped[:, 1], out[:, 0], atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("case", ["chem_true", "chem_full", "chem_no_tables", "unlock_tied", "stack"])
+def test_code_predict_equals_argmax_of_the_parameters(case):
+    """Without gradients, ``predict`` builds the one-hot prediction from value codes (lookup-table
+    columns, argmax of the recursion targets only); it must equal the one-hot argmax of
+    ``forward_params`` in every table/recursion split, with tied nodes and with nodes of
+    different sizes (padded logits), and for batches that are deduplicated or not."""
+    if case.startswith("chem"):
+        env = grader_envs.ChemistryEnv(num_objects=5, graph="jungle")
+        graph = CausalGraph.full(env.node_layout) if case == "chem_full" else env.true_graph.clone()
+    elif case == "unlock_tied":
+        env = grader_envs.UnlockEnv(setting="C", split="test")
+        graph = env.true_graph.clone()
+    else:
+        env = grader_envs.StackEnv()
+        graph = env.true_graph.clone()
+    layout = env.node_layout
+    model = CausalWorldModel(layout, graph, hidden_size=16, lookup_limit=0 if case == "chem_no_tables" else 16384)
+    with torch.no_grad():  # untrained logits are close together: sharpen them so argmax is not a near tie
+        model.dec_weight.mul_(20)
+    structure = model._structure()
+    if case == "chem_true":
+        assert structure["lookup"]
+    if case == "chem_full":
+        assert structure["prefix"] and not structure["lookup"]
+    for n, repeat in ((7, False), (300, True), (300, False)):
+        obs, act = random_batch(layout, n, seed=n + repeat)
+        if repeat:
+            obs[: n // 2], act[: n // 2] = obs[0], act[0]
+        with torch.no_grad():
+            fast = model.predict(obs, act)
+            ref = model.params_to_observation(model.forward_params(obs, act))
+        assert fast.shape == ref.shape
+        assert torch.equal(fast, ref)
+    with torch.enable_grad():  # with gradients: the parameter path
+        assert torch.equal(model.predict(obs, act), ref)

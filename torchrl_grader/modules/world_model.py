@@ -159,6 +159,13 @@ class CausalWorldModel(NodeWorldModelBase):
         is_cat = torch.zeros(s, dtype=torch.bool)
         is_cat[self._src_cat] = True
         self.register_buffer("_src_is_cat", is_cat, persistent=False)
+        # Additive mask of the padded logit columns (-inf past a node's size) and the flat-observation
+        # start of every state node: the no-gradient ``predict`` works on value codes.
+        self.register_buffer(
+            "_out_pad", torch.zeros(m, self._o).masked_fill(~self._out_valid, float("-inf")), persistent=False
+        )
+        starts = torch.tensor([0] + [nd.size for nd in layout.state[:-1]], dtype=torch.long).cumsum(0)
+        self.register_buffer("_obs_start", starts[None, :], persistent=False)
         self._structure_cache: tuple | None = None
         self._table_cache: tuple | None = None
         self._weights_cache: dict = {}
@@ -327,13 +334,19 @@ class CausalWorldModel(NodeWorldModelBase):
                 total += rows.shape[0]
             return torch.cat(tables, 0), torch.tensor(row_offsets, device=device), strides.to(device)
 
-        full = []
+        full, codes = [], []
         for j in lookup:
             srcs = ([j] if own[j] else []) + self._parents(others, j)
             pj = int(self._param_of[j])
-            full.append((srcs, hidden_table(j, srcs) @ self.dec_weight[pj].T + self.dec_bias[pj]))
+            logits = hidden_table(j, srcs) @ self.dec_weight[pj].T + self.dec_bias[pj]
+            full.append((srcs, logits))
+            if self.layout.state[j].is_categorical:
+                codes.append((logits + self._out_pad[j]).argmax(-1))  # the predicted value of each row
+            else:
+                codes.append(torch.zeros(logits.shape[0], dtype=torch.long, device=device))
         out = {
             "lookup": stack(full),
+            "lookup_codes": torch.cat(codes) if codes else None,
             "prefix": stack([(srcs, hidden_table(j, srcs)) for j, (srcs, _) in prefix.items()]),
         }
         self._table_cache = (key, out)
@@ -360,29 +373,79 @@ class CausalWorldModel(NodeWorldModelBase):
         batch_shape = observation.shape[:-1]
         observation = observation.reshape(-1, observation.shape[-1])
         action = action.reshape(-1, action.shape[-1]).to(observation.dtype)
-        b = observation.shape[0]
         structure = self._structure()
         rows, conts = self._source_values(observation, action)  # rows [B, S]
-        inverse = None
-        if (self.dedup_min and b >= self.dedup_min and conts is None and not torch.is_grad_enabled()
-                and structure["rest"] is not None):
-            # Identical inputs give identical predictions: planning batches repeat themselves a lot
-            # (every candidate starts from the same state; many action sequences meet again), so
-            # the recursion runs on the distinct input rows only and the result is gathered back.
-            if self._joint_strides is not None:
-                unique, inverse = torch.unique((rows - self._value_offset) @ self._joint_strides, return_inverse=True)
-            else:
-                unique, inverse = torch.unique(rows, dim=0, return_inverse=True)
-            if unique.shape[0] > 0.75 * b:
-                inverse = None
-            else:
-                first = torch.empty(unique.shape[0], dtype=torch.long, device=rows.device)
-                first.scatter_(0, inverse, torch.arange(b, device=rows.device))
-                rows, observation = rows.index_select(0, first), observation.index_select(0, first)
+        rows, observation, inverse = self._dedup(rows, observation, conts, structure)
         out = self._params_from_rows(observation, rows, conts, structure)
         if inverse is not None:
             out = out.index_select(0, inverse)
         return out.reshape(*batch_shape, self._m, self._o)
+
+    def predict(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Predicted flat next observation (one-hot argmax / Gaussian mean).
+
+        Without gradients and with categorical nodes only (planning), the prediction is built
+        from value codes directly: a lookup target's code is a precomputed column of its table
+        (the argmax of each table row), only the recursion targets' logits are computed and
+        reduced, and the one-hot output is one ``scatter``. Equal to
+        ``params_to_observation(forward_params(...))``, which is used otherwise.
+        """
+        if torch.is_grad_enabled() or self._src_cont:
+            return super().predict(observation, action)
+        batch_shape = observation.shape[:-1]
+        observation = observation.reshape(-1, observation.shape[-1])
+        action = action.reshape(-1, action.shape[-1]).to(observation.dtype)
+        structure = self._structure()
+        rows, _ = self._source_values(observation, action)
+        rows, observation, inverse = self._dedup(rows, observation, None, structure)
+        codes = self._codes_from_rows(observation, rows, structure)  # [B', M]
+        if inverse is not None:
+            codes = codes.index_select(0, inverse)
+        out = observation.new_zeros(codes.shape[0], observation.shape[-1])
+        out.scatter_(1, codes + self._obs_start, 1.0)
+        return out.reshape(*batch_shape, out.shape[-1])
+
+    def _dedup(self, rows, observation, conts, structure):
+        """Without gradients, the distinct input rows of a large all-categorical batch (and the
+        inverse index that gathers the results back), or the batch unchanged (inverse ``None``)."""
+        b = rows.shape[0]
+        if not (self.dedup_min and b >= self.dedup_min and conts is None and not torch.is_grad_enabled()
+                and structure["rest"] is not None):
+            return rows, observation, None
+        # Identical inputs give identical predictions: planning batches repeat themselves a lot
+        # (every candidate starts from the same state; many action sequences meet again), so
+        # the recursion runs on the distinct input rows only and the result is gathered back.
+        if self._joint_strides is not None:
+            unique, inverse = torch.unique((rows - self._value_offset) @ self._joint_strides, return_inverse=True)
+        else:
+            unique, inverse = torch.unique(rows, dim=0, return_inverse=True)
+        if unique.shape[0] > 0.75 * b:
+            return rows, observation, None
+        first = torch.empty(unique.shape[0], dtype=torch.long, device=rows.device)
+        first.scatter_(0, inverse, torch.arange(b, device=rows.device))
+        return rows.index_select(0, first), observation.index_select(0, first), inverse
+
+    def _codes_from_rows(self, observation, rows, structure) -> torch.Tensor:
+        """Predicted value code of every (categorical) target ``[B, M]``, without gradients."""
+        b = observation.shape[0]
+        use_tables = bool(structure["lookup"] or structure["prefix"])
+        plan = structure["rest"] if use_tables else structure["recursive"]
+        codes = rows.new_empty(b, self._m)
+        h_start = None
+        if use_tables:
+            tables = self._lookup_tables(structure)
+            src_codes = rows - self._value_offset
+            if tables["lookup"] is not None:
+                _, row_offsets, strides = tables["lookup"]
+                codes[:, structure["lookup"]] = tables["lookup_codes"][_mixed_radix(src_codes, strides) + row_offsets]
+            if tables["prefix"] is not None:
+                table, row_offsets, strides = tables["prefix"]
+                h_start = (structure["prefix_pos"], table[(_mixed_radix(src_codes, strides) + row_offsets).T])
+        if plan is not None:
+            order, own, steps, _, gather = plan
+            res = self._recurse(observation, rows, None, order, own, steps, gather, h_start)  # [k, B, O]
+            codes[:, order] = res.add_(self._out_pad[order][:, None, :]).argmax(-1).T
+        return codes
 
     def _params_from_rows(self, observation, rows, conts, structure) -> torch.Tensor:
         b, m = observation.shape[0], self._m
