@@ -245,8 +245,11 @@ class CausalWorldModel(NodeWorldModelBase):
             "others": others,
         }
         if out["rest"] is not None:
-            pos = {j: i for i, j in enumerate(out["rest"][0].tolist())}
-            out["prefix_pos"] = torch.tensor([pos[j] for j in prefix], dtype=torch.long, device=device)
+            # Prefix tables are stacked in the recursion's target order, so when every recursion
+            # target has one the hidden states after the prefixes are the start state as they are.
+            rest_order = out["rest"][0].tolist()
+            out["prefix"] = prefix = {j: prefix[j] for j in rest_order if j in prefix}
+            out["prefix_pos"] = torch.tensor([rest_order.index(j) for j in prefix], dtype=torch.long, device=device)
         self._structure_cache = (key, out)
         return out
 
@@ -289,10 +292,12 @@ class CausalWorldModel(NodeWorldModelBase):
 
         Rebuilt when the graph or any parameter changes (parameters' in-place version counters), so
         within a planning call and across the calls between two optimiser steps it is built once.
-        Returns ``{"lookup": ..., "prefix": ...}``, each ``None`` or ``(rows, row_offset per
-        target, mixed-radix strides [S, n_targets])``: a sample's source codes times the strides,
-        plus the target's offset, is its row. Lookup rows are prediction parameters ``[., O]``;
-        prefix rows are the GRU hidden state after the prefix ``[., H]``.
+        Returns ``{"lookup": ..., "lookup_codes": ..., "prefix": ...}``; ``lookup`` and ``prefix``
+        are ``None`` or ``(rows, row_offset per target, mixed-radix strides [S, n_targets], the
+        strides and offsets as floats)``: a sample's source codes times the strides, plus the
+        target's offset, is its row (:func:`_table_rows`). Lookup rows are prediction parameters
+        ``[., O]`` and ``lookup_codes`` their argmax; prefix rows are the GRU hidden state after the
+        prefix ``[., H]``.
         """
         lookup, prefix = structure["lookup"], structure["prefix"]
         key = (self.graph.version, id(self.graph), self.weight_ih.device, tuple(p._version for p in self.parameters()))
@@ -332,7 +337,11 @@ class CausalWorldModel(NodeWorldModelBase):
                 tables.append(rows)
                 row_offsets.append(total)
                 total += rows.shape[0]
-            return torch.cat(tables, 0), torch.tensor(row_offsets, device=device), strides.to(device)
+            # Table row of a sample = its source codes times the strides plus the target's offset,
+            # one ``addmm`` in floating point: exact while every row index is below 2**24 (float32).
+            key_dtype = torch.float32 if total < 2**24 else torch.float64
+            return (torch.cat(tables, 0), torch.tensor(row_offsets, device=device), strides.to(device),
+                    strides.to(device, key_dtype), torch.tensor(row_offsets, device=device, dtype=key_dtype))
 
         full, codes = [], []
         for j in lookup:
@@ -436,11 +445,9 @@ class CausalWorldModel(NodeWorldModelBase):
             tables = self._lookup_tables(structure)
             src_codes = rows - self._value_offset
             if tables["lookup"] is not None:
-                _, row_offsets, strides = tables["lookup"]
-                codes[:, structure["lookup"]] = tables["lookup_codes"][_mixed_radix(src_codes, strides) + row_offsets]
+                codes[:, structure["lookup"]] = tables["lookup_codes"][_table_rows(src_codes, tables["lookup"])]
             if tables["prefix"] is not None:
-                table, row_offsets, strides = tables["prefix"]
-                h_start = (structure["prefix_pos"], table[(_mixed_radix(src_codes, strides) + row_offsets).T])
+                h_start = (structure["prefix_pos"], tables["prefix"][0][_table_rows(src_codes, tables["prefix"]).T])
         if plan is not None:
             order, own, steps, _, gather = plan
             res = self._recurse(observation, rows, None, order, own, steps, gather, h_start)  # [k, B, O]
@@ -457,11 +464,9 @@ class CausalWorldModel(NodeWorldModelBase):
             tables = self._lookup_tables(structure)
             codes = rows - self._value_offset
             if tables["lookup"] is not None:
-                table, row_offsets, strides = tables["lookup"]
-                out[:, structure["lookup"]] = table[_mixed_radix(codes, strides) + row_offsets]
+                out[:, structure["lookup"]] = tables["lookup"][0][_table_rows(codes, tables["lookup"])]
             if tables["prefix"] is not None:
-                table, row_offsets, strides = tables["prefix"]
-                h_start = (structure["prefix_pos"], table[(_mixed_radix(codes, strides) + row_offsets).T])  # [n_p, B, H]
+                h_start = (structure["prefix_pos"], tables["prefix"][0][_table_rows(codes, tables["prefix"]).T])  # [n_p, B, H]
         if plan is not None:
             order, own, steps, inverse, gather = plan
             res = self._recurse(observation, rows, conts, order, own, steps, gather, h_start)
@@ -481,27 +486,30 @@ class CausalWorldModel(NodeWorldModelBase):
         ops (``baddbmm`` x2, ``sigmoid``, ``addcmul`` + ``tanh``, ``lerp``).
         """
         b, k, h, nv = observation.shape[0], len(order), self.hidden_size, self._num_values
-        emb = torch.tanh(self.cat_embedding)  # [V, H]
         cont_emb = (
             # one embedding per continuous source; tied instances share their type's weights
             torch.tanh(torch.einsum("bsd,shd->bsh", conts, self.cont_weight.index_select(0, self._cont_slot))
                        + self.cont_bias.index_select(0, self._cont_slot))
             if conts is not None else None
         )
-        w = self._recursion_weights(order, emb, any(not step[3] for step in steps))
+        w = self._recursion_weights(order, any(not step[3] for step in steps))
+        emb = w["emb"]  # [V, H]
         w_ih, w_hh_rz, w_hh_n, b_hh_n, b_in, gi_table = (
             w["w_ih"], w["w_hh_rz"], w["w_hh_n"], w["b_hh_n"], w["b_in"], w["gi_table"]
         )
         tgt_cat = self._src_is_cat[order]
-        if nv:
-            h0 = emb.index_select(0, rows.index_select(1, order).T.reshape(-1)).view(k, b, h)
+        if h_start is not None and h_start[1].shape[0] == k:
+            hcur = h_start[1]  # every target starts after its table-covered prefix (in plan order)
         else:
-            h0 = observation.new_zeros(k, b, h)
-        if cont_emb is not None and (~tgt_cat).any():
-            h0 = torch.where(tgt_cat[:, None, None], h0, cont_emb[:, self._cont_row[order]].transpose(0, 1))
-        hcur = h0 * own[:, None, None].to(h0.dtype)
-        if h_start is not None:  # hidden states after the table-covered prefixes (no gradients)
-            hcur[h_start[0]] = h_start[1]
+            if nv:
+                h0 = emb.index_select(0, rows.index_select(1, order).T.reshape(-1)).view(k, b, h)
+            else:
+                h0 = observation.new_zeros(k, b, h)
+            if cont_emb is not None and (~tgt_cat).any():
+                h0 = torch.where(tgt_cat[:, None, None], h0, cont_emb[:, self._cont_row[order]].transpose(0, 1))
+            hcur = h0 * own[:, None, None].to(h0.dtype)
+            if h_start is not None:  # hidden states after the table-covered prefixes (no gradients)
+                hcur[h_start[0]] = h_start[1]
         actives = tuple(step[0] for step in steps)
         if not steps:
             return torch.baddbmm(w["dec_bias"], hcur, w["dec_weight"])
@@ -525,11 +533,14 @@ class CausalWorldModel(NodeWorldModelBase):
                 gis.append(gi.reshape(-1, 3 * h))
             table = torch.cat(gis, 0)
             idx = torch.arange(table.shape[0], device=table.device)
-        tab_rz, tab_n = table.split([2 * h, h], -1)
-        hs = _GRURecursion.apply(tab_rz, tab_n, idx, hcur, w_hh_rz, w_hh_n, b_hh_n, actives)  # [k, B, H], plan order
+        if torch.is_grad_enabled():
+            tab_rz, tab_n = table.split([2 * h, h], -1)
+            hs = _GRURecursion.apply(tab_rz, tab_n, idx, hcur, w_hh_rz, w_hh_n, b_hh_n, actives)  # [k, B, H], plan order
+        else:
+            hs = _gru_recursion_no_grad(table, idx, hcur, w["w_hh"], w["b_gh"], actives)
         return torch.baddbmm(w["dec_bias"], hs, w["dec_weight"])
 
-    def _recursion_weights(self, order, emb, need_gi_table: bool):
+    def _recursion_weights(self, order, need_gi_table: bool):
         """Per-target weights of the recursion in plan order, and the input-gate table.
 
         Without gradients they only change with the parameters, so they are cached on the
@@ -543,6 +554,7 @@ class CausalWorldModel(NodeWorldModelBase):
             if cached is not None and cached[0] == key:
                 return cached[1]
         h, k, nv = self.hidden_size, len(order), self._num_values
+        emb = torch.tanh(self.cat_embedding)  # [V, H]: every categorical value's embedding
         slot = self._param_of.index_select(0, order)  # parameter slot of each target
         w_hh_rz, w_hh_n = self.weight_hh.index_select(0, slot).transpose(1, 2).split([2 * h, h], -1)
         b_hh_rz, b_hh_n = self.bias_hh.index_select(0, slot).split([2 * h, h], -1)
@@ -550,8 +562,12 @@ class CausalWorldModel(NodeWorldModelBase):
         # Input-gate bias with the recurrent r/z bias folded in: r, z = sigmoid(gi_rz + W_hrz h).
         b_in = self.bias_ih.index_select(0, slot) + nn.functional.pad(b_hh_rz, (0, h))
         out = {
+            "emb": emb,
             "w_ih": w_ih, "w_hh_rz": w_hh_rz, "w_hh_n": w_hh_n, "b_hh_n": b_hh_n[:, None, :], "b_in": b_in,
             "dec_bias": self.dec_bias.index_select(0, slot)[:, None, :],
+            # No-gradient recursion: all three recurrent gate terms in one ``baddbmm``.
+            "w_hh": self.weight_hh.index_select(0, slot).transpose(1, 2).contiguous() if key is not None else None,
+            "b_gh": nn.functional.pad(b_hh_n, (2 * h, 0))[:, None, :] if key is not None else None,
             "dec_weight": self.dec_weight.index_select(0, slot).transpose(1, 2),
             # Input-gate term of every (target, categorical value): [k * V, 3H], gathered per sample.
             "gi_table": torch.baddbmm(b_in[:, None, :], emb.expand(k, -1, -1), w_ih.transpose(1, 2)).view(k * nv, 3 * h)
@@ -562,9 +578,10 @@ class CausalWorldModel(NodeWorldModelBase):
         return out
 
 
-def _mixed_radix(codes: torch.Tensor, strides: torch.Tensor) -> torch.Tensor:
-    """``codes @ strides`` for integer tensors, done in float64 (exact here, and BLAS-fast)."""
-    return (codes.double() @ strides.double()).long()
+def _table_rows(codes: torch.Tensor, entry: tuple) -> torch.Tensor:
+    """Rows ``[B, n_targets]`` of a stacked table (see ``_lookup_tables``) for source codes ``[B, S]``."""
+    strides, offsets = entry[3], entry[4]
+    return torch.addmm(offsets, codes.to(strides.dtype), strides).long()
 
 
 def _gru_cell(gi: torch.Tensor, gh: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
@@ -575,6 +592,26 @@ def _gru_cell(gi: torch.Tensor, gh: torch.Tensor, h: torch.Tensor) -> torch.Tens
     r, z = torch.sigmoid(gi_rz + gh_rz).chunk(2, -1)
     n = torch.tanh(torch.addcmul(gi_n, r, gh_n))
     return torch.lerp(n, h, z)
+
+
+def _gru_recursion_no_grad(table, idx, h, w_hh, b_gh, actives):
+    """:class:`_GRURecursion`'s forward without gradients: one gather of the input-gate rows
+    ``[R, 3H]`` and one ``baddbmm`` of the recurrent terms (``w_hh`` ``[k, H, 3H]``, bias ``b_gh``
+    ``[k, 1, 3H]`` zero on the r/z gates, whose recurrent bias is in the table) per step."""
+    b, hd = h.shape[1], h.shape[-1]
+    off, hcur, finished = 0, h, []
+    for a in actives:
+        if a < hcur.shape[0]:
+            hcur, done = hcur.split([a, hcur.shape[0] - a])
+            finished.append(done)
+        gi = table.index_select(0, idx[off:off + a * b]).view(a, b, 3 * hd)
+        off += a * b
+        gh = torch.baddbmm(b_gh[:a], hcur, w_hh[:a])
+        rz = gi[..., : 2 * hd].add_(gh[..., : 2 * hd]).sigmoid_()
+        n = gi[..., 2 * hd:].addcmul_(rz[..., :hd], gh[..., 2 * hd:]).tanh_()
+        hcur = torch.lerp(n, hcur, rz[..., hd:])
+    finished.append(hcur)
+    return torch.cat(finished[::-1], 0) if len(finished) > 1 else hcur
 
 
 class _GRURecursion(torch.autograd.Function):
