@@ -171,3 +171,28 @@ def test_bad_arguments():
         _pvalues(data, layout, mask=torch.ones(2, 2, dtype=torch.bool))
     with pytest.raises(ValueError, match="Unknown categorical_pairs"):
         discover(data, layout, categorical_pairs="fcit")
+
+
+def test_leave_one_out_closed_form_matches_refitting():
+    # The default (folds=None) computes leave-one-out from one fit; refitting both models without
+    # each sample in turn (the k-fold path with n singleton folds) must give the same p-values.
+    from torchrl_grader.discovery.regression import _cross_fitted_pvalues, _loo_pvalues, _loo_restricted
+
+    g = torch.Generator().manual_seed(0)
+    n, p = 120, 3
+    z, x = torch.randn(n, 3, generator=g), torch.randn(p, n, 2, generator=g)
+    w = torch.randn(3, 18, generator=g)
+    a = torch.cat([torch.ones(n, 1), z, torch.cos(z @ w), torch.sin(z @ w)], -1)
+    b = torch.cat([x, torch.cos(x @ torch.randn(2, 6, generator=g) + z[:, :1])], -1)
+    y = torch.randn(p, n, 2, generator=g) + z[:, :1] + torch.tensor([0.0, 0.3, 1.0])[:, None, None] * x[..., :1]
+    held = [torch.tensor([i]) for i in range(n)]
+    for dtype in (torch.float64, torch.float32):
+        loo = _loo_pvalues(_loo_restricted(a.to(dtype), 1e-3), b.to(dtype), y.to(dtype))
+        ref = _cross_fitted_pvalues(a.double(), b.double(), y.double(), held, 1e-3)
+        assert torch.allclose(loo, ref, rtol=1e-3, atol=1e-6), (dtype, loo, ref)
+    assert ref[2] < ETA < ref[0]  # the strong source is found, the absent one not
+    # Through the public function: leave-one-out by default, and folds=n is the same thing.
+    layout, graph = _self_and_action_graph(3)
+    data = synthetic_transitions(layout, graph, 200, seed=0)
+    assert torch.equal(_pvalues(data, layout), _pvalues(data, layout, folds=200))
+    assert not torch.equal(_pvalues(data, layout), _pvalues(data, layout, folds=10))

@@ -32,7 +32,7 @@ def independence_pvalues(
     categorical_pairs: str = "chi2",
     num_features: int = 24,
     z_features: int = 128,
-    folds: int = 10,
+    folds: int | None = None,
     ridge: float = 1e-3,
     bandwidth: float = 1.0,
     generator: torch.Generator | int | None = None,
@@ -98,7 +98,7 @@ def discover(
     categorical_pairs: str = "chi2",
     num_features: int = 24,
     z_features: int = 128,
-    folds: int = 10,
+    folds: int | None = None,
     ridge: float = 1e-3,
     bandwidth: float = 1.0,
     generator: torch.Generator | int | None = None,
@@ -130,8 +130,8 @@ def discover(
             test used for every pair that involves a continuous node
             (:func:`~torchrl_grader.discovery.regression.regression_pvalues`): random Fourier
             frequencies of the source (24) and of the conditioning set (128, capped at ``n / 16``),
-            cross-fitting folds (10), ridge penalty (1e-3), feature length scale (1.0), and the
-            seed or ``torch.Generator`` of the random features and folds (default seed 0: the same
+            cross-fitting folds (default ``None``: leave-one-out, in closed form), ridge penalty
+            (1e-3), feature length scale (1.0), and the seed or ``torch.Generator`` of the random features and folds (default seed 0: the same
             data give the same graph).
         screening (bool): after the first-level test, remove a state edge ``u -> v`` that another
             kept state parent ``w`` of ``v`` screens off (PC's order-1 step, see

@@ -22,10 +22,14 @@ The joint features reuse the restricted features' ``Z``-frequencies, so their ``
 in the restricted span: the full model gains no extra capacity in ``Z`` alone, which would otherwise
 let it "explain" a misfit of the restricted model through any source correlated with ``Z``.
 
-**Statistic.** The samples are split into ``folds`` folds; on each, both models are fitted on the
-other folds (one Gram matrix per pair, fold Grams by subtraction, Cholesky solves in float64) and
-evaluated on the held-out fold: residual ``r_i = y_i - f_R(i)`` and improvement
-``delta_i = f_F(i) - f_R(i)``. The statistic is the studentised mean of ``S_i = <r_i, delta_i>``,
+**Statistic.** Every sample is predicted by both models fitted without it: by default
+leave-one-out (``folds=None``), in closed form from one fit on all samples (ridge leave-one-out
+residuals ``e_i / (1 - h_i)`` from the hat matrix's diagonal ``h``; the full model's hat matrix is the
+restricted one plus a rank-``fb`` term of the source's columns, see :func:`_loo_pvalues`), so one
+Cholesky factor of the restricted Gram matrix serves every pair that shares the conditioning set,
+and no fit is repeated per fold. With an int ``folds`` the samples are split into that many folds
+and both models are refitted on the other folds for each (fold Grams by subtraction). Held out:
+residual ``r_i = y_i - f_R(i)`` and improvement ``delta_i = f_F(i) - f_R(i)``. The statistic is the studentised mean of ``S_i = <r_i, delta_i>``,
 ``T = sqrt(n) mean(S) / sd(S)``, with one-sided p-value ``1 - Phi(T)``.
 
 **Calibration.** The per-sample error difference of the restricted and full models is
@@ -86,13 +90,17 @@ def _standardise(x: torch.Tensor) -> torch.Tensor:
 
 
 def _check_args(num_features, folds, ridge, bandwidth, chunk_size, n):
-    for name, value, low in (("num_features", num_features, 1), ("folds", folds, 2), ("chunk_size", chunk_size, 1)):
+    for name, value, low in (("num_features", num_features, 1), ("folds", 2 if folds is None else folds, 2),
+                             ("chunk_size", chunk_size, 1)):
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
             raise ValueError(f"{name} must be an int >= {low}, got {value!r}.")
     for name, value in (("ridge", ridge), ("bandwidth", bandwidth)):
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
             raise ValueError(f"{name} must be a positive finite number, got {value!r}.")
-    if n < 2 * folds:
+    if folds is None:
+        if n < 4:
+            raise ValueError(f"The regression test needs at least 4 samples, got {n}.")
+    elif n < 2 * folds and folds != n:
         raise ValueError(f"The regression test needs at least 2 * folds = {2 * folds} samples, got {n}.")
 
 
@@ -116,7 +124,7 @@ def regression_pvalues(
     mask: torch.Tensor | None = None,
     num_features: int = 24,
     z_features: int = 128,
-    folds: int = 10,
+    folds: int | None = None,
     ridge: float = 1e-3,
     bandwidth: float = 1.0,
     generator: torch.Generator | int | None = None,
@@ -139,8 +147,10 @@ def regression_pvalues(
             features per pair. Default 24.
         z_features (int): random Fourier frequencies of the restricted model (conditioning set
             only), at most ``n // 16`` and at least ``num_features``. Default 128.
-        folds (int): cross-fitting folds. Default 10 (more folds: training sets closer to the
-            full data, whose fits are closer to the symmetric case of the calibration argument).
+        folds (int, optional): cross-fitting folds. Default ``None``: leave-one-out (``n`` folds),
+            computed in closed form, the fastest and the limit that the calibration argument's
+            symmetric case approaches as folds grow. An int ``k`` refits both models on ``k``
+            folds (``k = n`` is leave-one-out, also in closed form).
         ridge (float): ridge penalty on the mean squared error (features are standardised).
         bandwidth (float): length scale of the random features in units of the inputs' standard
             deviation (times the square root of the input dimension).
@@ -192,42 +202,60 @@ def regression_pvalues(
     # The first ``d`` Z-frequencies are shared with the joint features; the restricted model has
     # ``z_features`` in all (more capacity in Z than the full model adds), at most n / 16 of them.
     # Calibration depends on this ratio (simulation of ``test_calibrated_false_positive_rate_and_power``'s
-    # scenario, false-positive rate at eta = 0.01): n / 16 gave 0.98 % / 0.63 % / 0.71 % at
+    # scenario, false-positive rate at eta = 0.01, 10 folds): n / 16 gave 0.98 % / 0.63 % / 0.71 % at
     # n = 400 / 1000 / 2000; n / 8 gave 0.67 % / 0.27 % (too conservative) / 0.71 %; a fixed 64 gave
-    # 3.6 % at n = 2000 (a restricted model too small for the data: anti-conservative).
+    # 3.6 % at n = 2000 (a restricted model too small for the data: anti-conservative). With
+    # leave-one-out (the default) n / 16 gives 1.25 % / 0.80 % / 0.89 %.
     dzf = max(d, min(z_features, n // 16))
     w_z = torch.randn(dz, dzf, generator=gen, dtype=torch.float64)
     w_x = torch.randn(dx, d, generator=gen, dtype=torch.float64)
     phase = torch.rand(dzf, generator=gen, dtype=torch.float64) * 2 * math.pi
-    fold_of = torch.randperm(n, generator=gen) % folds
-    held = [torch.nonzero(fold_of == k).flatten() for k in range(folds)]
+    if folds is None or folds == n:
+        held = None
+    else:
+        fold_of = torch.randperm(n, generator=gen) % folds
+        held = [torch.nonzero(fold_of == k).flatten() for k in range(folds)]
 
-    # Pairs with the same conditioning set share the restricted design (one Gram and Cholesky per
-    # fold); only the source's extra columns are per pair.
+    # Pairs with the same conditioning set share the restricted design (one Gram matrix and
+    # Cholesky factor, per fold or for leave-one-out); only the source's extra columns are per pair.
+    # Designs are float32 (their products are the bulk of the work), the solves float64.
+    f32 = torch.float32
+    sources32 = [src.to(f32) for src in sources]
+    nxt32 = [t.to(f32) for t in nxt]
+    w_z32, w_x32, phase32 = w_z.to(f32), w_x.to(f32), phase.to(f32)
     groups: dict[tuple[int, ...], list[tuple[int, int]]] = {}
     for pair in pairs:
         groups.setdefault(tuple(cond[pair]), []).append(pair)
     for cset, members in groups.items():
         if cset:
-            z = torch.cat([sources[q] for q in cset], -1)
-            proj_z = (z @ w_z[:z.shape[1]]) / (bandwidth * math.sqrt(z.shape[1])) + phase
-            restricted = torch.cat([torch.ones(n, 1, dtype=torch.float64), z, torch.cos(proj_z), torch.sin(proj_z)], -1)
+            z = torch.cat([sources32[q] for q in cset], -1)
+            dzc = z.shape[1]
+            proj_z = torch.addmm(phase32, z, w_z32[:dzc], alpha=1.0 / (bandwidth * math.sqrt(dzc)))
+            restricted = torch.empty(n, 1 + dzc + 2 * dzf, dtype=f32)
+            restricted[:, 0] = 1.0
+            restricted[:, 1:1 + dzc] = z
+            torch.cos(proj_z, out=restricted[:, 1 + dzc:1 + dzc + dzf])
+            torch.sin(proj_z, out=restricted[:, 1 + dzc + dzf:])
         else:
-            proj_z = phase.expand(n, dzf)
-            restricted = torch.ones(n, 1, dtype=torch.float64)
+            proj_z = phase32.expand(n, dzf)
+            restricted = torch.ones(n, 1, dtype=f32)
+        fit = _loo_restricted(restricted, ridge) if held is None else None
         for start in range(0, len(members), chunk_size):
             chunk = members[start:start + chunk_size]
             c = len(chunk)
-            x = torch.zeros(c, n, dx, dtype=torch.float64)
-            y = torch.zeros(c, n, dy, dtype=torch.float64)
-            proj_x = torch.zeros(c, n, d, dtype=torch.float64)
+            extra = torch.zeros(c, n, dx + d, dtype=f32)
+            y = torch.zeros(c, n, dy, dtype=f32)
             for k, (i, j) in enumerate(chunk):
-                src = sources[i]
-                x[k, :, :src.shape[1]] = src
-                proj_x[k] = (src @ w_x[:src.shape[1]]) / (bandwidth * math.sqrt(src.shape[1]))
-                y[k, :, :nxt[j].shape[1]] = nxt[j]
-            extra = torch.cat([x, torch.cos(proj_z[:, :d] + proj_x)], -1)
-            stats = _cross_fitted_pvalues(restricted.float(), extra.float(), y.float(), held, ridge)
+                src = sources32[i]
+                extra[k, :, :src.shape[1]] = src
+                proj_x = torch.addmm(proj_z[:, :d], src, w_x32[:src.shape[1]],
+                                     alpha=1.0 / (bandwidth * math.sqrt(src.shape[1])))
+                torch.cos(proj_x, out=extra[k, :, dx:])
+                y[k, :, :nxt32[j].shape[1]] = nxt32[j]
+            if held is None:
+                stats = _loo_pvalues(fit, extra, y)
+            else:
+                stats = _cross_fitted_pvalues(restricted, extra, y, held, ridge)
             for k, (i, j) in enumerate(chunk):
                 pvalues[i, j] = stats[k]
     return pvalues
@@ -273,6 +301,76 @@ def _cross_fitted_pvalues(a, b, y, held, ridge: float) -> torch.Tensor:
         delta = (bh.to(f64) - ah64 @ gamma) @ beta_b
         resid = yh.to(f64) - ah64 @ beta_r
         s[:, idx] = (resid * delta).sum(-1)
+    mean = s.mean(1)
+    sd = s.std(1, correction=1)
+    # A statistic without spread (delta identically 0: nothing to learn from the source) has no
+    # evidence against independence.
+    ok = sd > 1e-12 * (1.0 + mean.abs())
+    return _studentised_pvalues(s, n)
+
+
+def _loo_restricted(a: torch.Tensor, ridge: float):
+    """Leave-one-out factors of the restricted model on the design ``a`` ``[n, fa]``.
+
+    Returns ``(L, Q, h, lam)``: the Cholesky factor (float64) of ``A^T A + lam I`` with
+    ``lam = ridge * (n - 1)``, ``Q = A L^-T`` ``[n, fa]`` (dtype of ``a``) and the leverages
+    ``h_i = |Q_i|^2`` (float64).
+    """
+    n, fa = a.shape
+    lam = ridge * (n - 1)
+    gram = (a.T @ a).to(torch.float64)
+    gram.diagonal().add_(lam)
+    chol = _cholesky(gram)
+    q = torch.linalg.solve_triangular(chol.mT.to(a.dtype), a, upper=True, left=False)
+    h = torch.linalg.vector_norm(q, dim=1).to(torch.float64).square_()
+    return chol, q, h, lam
+
+
+def _loo_pvalues(restricted, b, y) -> torch.Tensor:
+    """:func:`_cross_fitted_pvalues` with ``n`` folds of one sample (leave-one-out), in closed form.
+
+    ``restricted``: :func:`_loo_restricted` of the shared design ``A``; ``b``: per-pair extra columns
+    ``[P, n, fb]``; ``y``: per-pair targets ``[P, n, dy]``. A ridge fit with penalty
+    ``lam = ridge * (n - 1)`` on the unnormalised Gram matrix is the fit on ``n - 1`` samples of
+    :func:`_cross_fitted_pvalues`; its leave-one-out residual is ``e_i / (1 - h_i)``, with ``e`` the
+    full-data residual and ``h`` the diagonal of the hat matrix. The full model's hat matrix is the
+    restricted one plus ``C S^-1 C^T`` (``C = B - A Gamma``, ``Gamma = (A^T A + lam)^-1 A^T B``,
+    ``S = C^T C + lam (I + Gamma^T Gamma)`` the Schur complement of the restricted block), so
+    ``h_F = h + k`` with ``k_i = c_i^T S^-1 c_i``, ``e_F = e - g`` with ``g = C S^-1 C^T y``, and the
+    leave-one-out improvement is ``delta = g / (1 - h - k) - e k / ((1 - h) (1 - h - k))`` (no
+    difference of nearly equal terms). One factorisation of the restricted Gram matrix serves every
+    pair and sample.
+    """
+    chol, q, h, lam = restricted
+    p, n, fb = b.shape
+    dy = y.shape[-1]
+    fa = q.shape[1]
+    f64 = torch.float64
+    # Both the source's columns and the target, for all pairs: one wide product with Q each way.
+    flat = torch.cat([b, y], -1).permute(1, 0, 2).reshape(n, p * (fb + dy))
+    proj = q.T @ flat  # [fa, p (fb + dy)] = L^-1 A^T [B, y]
+    resid = torch.addmm(flat, q, proj, alpha=-1.0).to(f64).reshape(n, p, fb + dy).permute(1, 0, 2)
+    c, e = resid[..., :fb], resid[..., fb:]  # the part of B, resp. y, the restricted model leaves
+    coef = torch.linalg.solve_triangular(chol.mT, proj.to(f64), upper=True).reshape(fa, p, fb + dy).permute(1, 0, 2)
+    gamma, beta_r = coef[..., :fb], coef[..., fb:]
+    ct = c.transpose(1, 2)
+    schur = ct @ c + lam * (torch.eye(fb, dtype=f64) + gamma.transpose(1, 2) @ gamma)
+    # C^T y = C^T e + lam Gamma^T beta_R (C^T A = lam Gamma^T), without the cancellation of B^T y - ...
+    cty = ct @ e + lam * gamma.transpose(1, 2) @ beta_r
+    chol_s = _cholesky(schur)
+    g = c @ torch.cholesky_solve(cty, chol_s)  # [p, n, dy]: full minus restricted full-data fit
+    w = torch.linalg.solve_triangular(chol_s, ct, upper=False)  # L_S^-1 C^T
+    k = (w * w).sum(1)  # [p, n]: the full model's extra leverages
+    # 1 - h and 1 - h - k are positive (ridge > 0); the clamp only guards against rounding when a
+    # sample is fitted almost exactly (fewer samples than features).
+    one_h = (1.0 - h).clamp_min(1e-12)[None, :]
+    one_hk = (one_h - k).clamp_min(1e-12)
+    r = e / one_h[..., None]
+    delta = g / one_hk[..., None] - e * (k / (one_h * one_hk))[..., None]
+    return _studentised_pvalues((r * delta).sum(-1), n)
+
+
+def _studentised_pvalues(s: torch.Tensor, n: int) -> torch.Tensor:
     mean = s.mean(1)
     sd = s.std(1, correction=1)
     # A statistic without spread (delta identically 0: nothing to learn from the source) has no
