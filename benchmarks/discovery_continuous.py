@@ -11,9 +11,18 @@ process (joblib's sequential backend). An edge is kept when ``p < eta``; FCIT's 
 as "no edge" and are reported. Data: :func:`synthetic.synthetic_transitions` on a random graph over
 a continuous layout (``--layout``), or any saved TensorDict of transitions with its layout and true
 graph (``--data``, a ``torch.save``'d dict with keys ``data``, ``layout`` (``NodeLayout.to_dict``)
-and ``graph`` (``CausalGraph.to_dict``)), e.g. Crash transitions.
+and ``graph`` (``CausalGraph.to_dict``)), or Crash transitions collected here (``--env crash``:
+``grader/Crash-{setting}-train`` episodes, each either the scripted expert with Gaussian action
+noise or uniform random actions, half and half; true graph :attr:`CrashEnv.true_graph`). With tied
+node types in the layout (Crash's pedestrian slots) ``discover`` returns :meth:`CausalGraph.tied`,
+and FCIT's graph is tied the same way before its SHD is taken.
+
+Both run on ``--threads`` threads (default 1: FCIT is sequential, so both get one core; on a shared
+machine more threads also make torch's timings erratic). Each data set gets one untimed warm-up
+call of ``discover``, then one timed call; FCIT is timed once.
 
     python benchmarks/discovery_continuous.py --transitions 2000 --seeds 3
+    python benchmarks/discovery_continuous.py --env crash --transitions 2000 --seeds 2
 """
 from __future__ import annotations
 
@@ -62,7 +71,41 @@ def fcit_graph(data, layout: NodeLayout, eta: float, test: str = "conditional"):
                 nans += 1
             else:
                 adj[i, j] = bool(p < eta)
-    return CausalGraph(layout, adj), time.perf_counter() - start, nans
+    graph = CausalGraph(layout, adj)
+    return (graph.tied() if layout.tied else graph), time.perf_counter() - start, nans
+
+
+def crash_transitions(transitions: int, setting: str = "I", seed: int = 0, noise: float = 0.3):
+    """``transitions`` Crash transitions (training split of ``setting``) and the true graph.
+
+    Every episode is, with probability 1/2, the scripted expert (:meth:`CrashEnv.expert_action`)
+    plus Gaussian noise of standard deviation ``noise`` (clipped to [-1, 1]), otherwise uniform
+    random actions; episodes run to the step limit (training episodes go on after the crash).
+    """
+    from tensordict import TensorDict
+    from grader_envs import CrashEnv
+
+    env = CrashEnv(setting=setting, split="train")
+    rng = np.random.default_rng(seed)
+    obs_l, act_l, nxt_l = [], [], []
+    ep = 0
+    while len(obs_l) < transitions:
+        obs, _ = env.reset(seed=seed * 100_003 + ep)
+        ep += 1
+        scripted = rng.random() < 0.5
+        for _ in range(env.max_steps):
+            if scripted:
+                a = np.clip(env.expert_action() + noise * rng.standard_normal(8), -1, 1).astype(np.float32)
+            else:
+                a = rng.uniform(-1, 1, 8).astype(np.float32)
+            nxt, _, term, trunc, _ = env.step(a)
+            obs_l.append(obs["observation"]); act_l.append(a); nxt_l.append(nxt["observation"])
+            obs = nxt
+            if term or trunc:
+                break
+    t = lambda x: torch.from_numpy(np.stack(x[:transitions]))
+    data = TensorDict({"observation": t(obs_l), "action": t(act_l), ("next", "observation"): t(nxt_l)}, [transitions])
+    return data, env.node_layout, env.true_graph
 
 
 def _layout(spec: str) -> NodeLayout:
@@ -82,10 +125,19 @@ def main():
     p.add_argument("--correlation", type=float, default=0.0, help="state correlation of the synthetic data")
     p.add_argument("--eta", type=float, default=0.01)
     p.add_argument("--data", default=None, help="a saved dict {data, layout, graph} instead of synthetic data")
+    p.add_argument("--env", choices=("synthetic", "crash"), default="synthetic",
+                   help="crash: --seeds data sets of --transitions Crash transitions instead of synthetic data")
+    p.add_argument("--setting", default="I", help="Crash setting (training split) with --env crash")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (FCIT runs sequentially)")
     args = p.parse_args()
     _import_fcit()
+    torch.set_num_threads(args.threads)
     runs = []
-    if args.data:
+    if args.env == "crash":
+        for seed in range(args.seeds):
+            data, layout, true = crash_transitions(args.transitions, args.setting, seed=seed)
+            runs.append((data, layout, true))
+    elif args.data:
         saved = torch.load(args.data, weights_only=False)
         layout = NodeLayout.from_dict(saved["layout"])
         runs.append((saved["data"], layout, CausalGraph.from_dict(saved["graph"])))
