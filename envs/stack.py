@@ -42,6 +42,14 @@ Goals (``setting`` x ``split``)
     ``C``: ``k`` in 1..2 in training, 1..5 at test. Composition needs no retraining: the tower has
     5 fixed slots in every setting, empty slots are a value of the slot nodes, so longer test goals
     only ask for values the model has predicted during exploration (random actions fill all slots).
+
+Tied slots (``tied_slots``)
+    With ``tied_slots=True`` (the default) the colour nodes of all slots form one tied node type, and so do the
+    shape nodes (``NodeLayout(tied=...)``): every slot's colour is predicted by one shared GRU /
+    decoder from the same embeddings ("fill me with the action's colour if I am empty, the slot
+    below is not and the action stacks"), so what is learnt on low slots, which the data show
+    most, holds for the high ones that long goals need. The true graph is unchanged (the "slot
+    below" edge joins two instances of a type and is kept as it is by :meth:`CausalGraph.tied`).
 """
 from __future__ import annotations
 
@@ -84,6 +92,9 @@ class StackEnv(gym.Env):
             (``terminated``). Default: on the test split only; training episodes go on to
             ``max_steps`` (the success reward is paid once, ``info["is_success"]`` stays true), so
             the data also covers the slots above short training goals (setting ``C``).
+        tied_slots (bool): tie the slots' colour nodes into one node type and the shape nodes
+            into another (see "Tied slots" above). Default True; False gives every slot its own
+            parameters (the untied ablation).
         render_mode (str, optional): ``"rgb_array"``.
 
     Examples:
@@ -113,6 +124,7 @@ class StackEnv(gym.Env):
         goal_seed: int = 0,
         end_on_stop: bool | None = None,
         end_on_success: bool | None = None,
+        tied_slots: bool = True,
         render_mode: str | None = None,
     ):
         if setting not in SETTINGS:
@@ -148,7 +160,9 @@ class StackEnv(gym.Env):
         state_nodes = []
         for i in range(n):
             state_nodes += [Node(f"colour{i}", c + 1), Node(f"shape{i}", k + 1)]
-        self.node_layout = NodeLayout(state_nodes, [Node("colour", c), Node("shape", k), Node("stop", 2)])
+        self.tied_slots = bool(tied_slots)
+        tied = [tuple(f"colour{i}" for i in range(n)), tuple(f"shape{i}" for i in range(n))] if self.tied_slots else ()
+        self.node_layout = NodeLayout(state_nodes, [Node("colour", c), Node("shape", k), Node("stop", 2)], tied=tied)
         dim = n * (c + 1 + k + 1)
         box = spaces.Box(0.0, 1.0, (dim,), np.float32)
         self.observation_space = spaces.Dict({"observation": box, "achieved_goal": box, "desired_goal": box})
