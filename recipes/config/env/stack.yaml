@@ -9,3 +9,4 @@ num_shapes: 5
 max_steps: 5
 stack_penalty: 0.1
 goal_seed: 0
+tied_slots: true      # one tied node type for the slots' colours, one for their shapes (false: untied ablation)
