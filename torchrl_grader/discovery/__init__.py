@@ -8,10 +8,11 @@ import torch
 
 from ..graph import Node
 from .independence import STATISTICS, TESTS, categorical_pvalues, informative_counts, screen_state_parents
-from .regression import conditioning_sets, regression_pvalues
+from .regression import CONDITIONING, conditioning_sets, regression_pvalues
 
 __all__ = ["discover", "independence_pvalues", "categorical_pvalues", "regression_pvalues", "conditioning_sets",
-           "TESTS", "STATISTICS", "CATEGORICAL_PAIRS", "DEFAULT_TEST"]
+           "TESTS", "STATISTICS", "CATEGORICAL_PAIRS", "DEFAULT_TEST", "CONDITIONING"]
+
 
 CATEGORICAL_PAIRS = ("chi2", "regression")
 
@@ -31,11 +32,13 @@ def independence_pvalues(
     min_samples: int = 20,
     categorical_pairs: str = "chi2",
     num_features: int = 24,
-    z_features: int = 128,
+    z_features: int | None = None,
     folds: int | None = None,
     ridge: float = 1e-3,
-    bandwidth: float = 1.0,
+    bandwidth: float | None = None,
     generator: torch.Generator | int | None = None,
+    conditioning: str = "target",
+    block_features: int | None = None,
 ):
     """p-values ``[M + N, M]`` of the independence of every source at ``t`` and target at ``t + 1``.
 
@@ -47,6 +50,8 @@ def independence_pvalues(
         raise ValueError(f"Unknown statistic {statistic!r}; expected one of {STATISTICS}.")
     if categorical_pairs not in CATEGORICAL_PAIRS:
         raise ValueError(f"Unknown categorical_pairs {categorical_pairs!r}; expected one of {CATEGORICAL_PAIRS}.")
+    if conditioning not in CONDITIONING:
+        raise ValueError(f"Unknown conditioning {conditioning!r}; expected one of {CONDITIONING}.")
     for key in ("observation", "action", ("next", "observation")):
         if key not in data.keys(True):
             raise KeyError(f"discover needs the key {key!r} in the data; found {sorted(map(str, data.keys(True, True)))}.")
@@ -61,7 +66,12 @@ def independence_pvalues(
             f"discover got {n} transitions, fewer than min_samples={min_samples}: too few for an "
             f"independence test; collect more data or lower min_samples."
         )
-    chi2 = categorical_pairs == "chi2"
+    # The chi-square test conditions on the categorical sets of the "target" rule only; conditioning
+    # on all other sources (continuous ones among them) is the regression test's.
+    chi2 = categorical_pairs == "chi2" and conditioning == "target"
+    if layout.all_categorical and categorical_pairs == "chi2" and conditioning != "target":
+        raise ValueError(f"conditioning={conditioning!r} needs the regression test: an all-categorical layout "
+                         f"uses the chi-square test unless categorical_pairs='regression'.")
     if layout.all_categorical and chi2:
         return categorical_pvalues(obs, act, nxt, layout, test=test, statistic=statistic, correction=correction)
     cat_state = [j for j, nd in enumerate(layout.state) if nd.is_categorical]
@@ -72,7 +82,7 @@ def independence_pvalues(
         mask[torch.tensor(cat_rows)[:, None], torch.tensor(cat_state)[None, :]] = False
     pvalues = regression_pvalues(obs, act, nxt, layout, test=test, mask=mask, num_features=num_features,
                                  z_features=z_features, folds=folds, ridge=ridge, bandwidth=bandwidth,
-                                 generator=generator)
+                                 generator=generator, conditioning=conditioning, block_features=block_features)
     if use_chi2:
         # Pairs whose source, target and conditioning set are all categorical keep the chi-square
         # test: the sub-layout of the categorical state nodes (and all actions) gives the same
@@ -97,13 +107,15 @@ def discover(
     min_samples: int = 20,
     categorical_pairs: str = "chi2",
     num_features: int = 24,
-    z_features: int = 128,
+    z_features: int | None = None,
     folds: int | None = None,
     ridge: float = 1e-3,
-    bandwidth: float = 1.0,
+    bandwidth: float | None = None,
     generator: torch.Generator | int | None = None,
     screening: bool = False,
     min_informative: int = 0,
+    conditioning: str = "target",
+    block_features: int | None = None,
 ) -> CausalGraph:
     """Estimates the transition causal graph from a batch of transitions.
 
@@ -129,14 +141,25 @@ def discover(
         num_features, z_features, folds, ridge, bandwidth, generator: options of the regression
             test used for every pair that involves a continuous node
             (:func:`~torchrl_grader.discovery.regression.regression_pvalues`): random Fourier
-            frequencies of the source (24) and of the conditioning set (128, capped at ``n / 16``),
+            frequencies of the source (24) and of the conditioning set (default 128, capped at ``n / 16``;
+            512 and ``n / 4`` with ``conditioning="all"``),
             cross-fitting folds (default ``None``: leave-one-out, in closed form), ridge penalty
-            (1e-3), feature length scale (1.0), and the seed or ``torch.Generator`` of the random features and folds (default seed 0: the same
+            (1e-3), feature length scale (default 1.0), and the seed or ``torch.Generator`` of the random features and folds (default seed 0: the same
             data give the same graph).
         screening (bool): after the first-level test, remove a state edge ``u -> v`` that another
             kept state parent ``w`` of ``v`` screens off (PC's order-1 step, see
             :func:`~torchrl_grader.discovery.independence.screen_state_parents`; all-categorical
             layouts). Default False.
+        conditioning (str): conditioning sets of the regression test. ``"target"`` (default): the
+            sets of the categorical conditional test (below). ``"all"``: every candidate ``u -> v``
+            given all the other sources (state and action nodes), the leave-one-covariate-out
+            (Granger) comparison, which removes edges that a parent omitted from the small sets
+            would explain (e.g. Crash's ``car1_vel`` for ``car1_pos'``); it uses every pair's
+            regression test (no chi-square sub-test), a larger restricted model and per-source
+            features (:data:`~torchrl_grader.discovery.regression.FEATURE_DEFAULTS`), and raises
+            on an all-categorical layout unless ``categorical_pairs="regression"``.
+        block_features (int, optional): random frequencies of each source node alone, added to
+            both models of the regression test (default per ``conditioning``: 0 / 8).
         min_informative (int): keep an edge whose conditional test has seen at least one but fewer
             than this many *events* (samples whose target's next value is not the one its stratum
             usually gives, :func:`~torchrl_grader.discovery.independence.informative_counts`): a
@@ -177,7 +200,8 @@ def discover(
     pvalues = independence_pvalues(
         data, layout, test=test, statistic=statistic, correction=correction, min_samples=min_samples,
         categorical_pairs=categorical_pairs, num_features=num_features, z_features=z_features, folds=folds,
-        ridge=ridge, bandwidth=bandwidth, generator=generator,
+        ridge=ridge, bandwidth=bandwidth, generator=generator, conditioning=conditioning,
+        block_features=block_features,
     )
     keep = pvalues < eta
     if not isinstance(min_informative, int) or isinstance(min_informative, bool) or min_informative < 0:

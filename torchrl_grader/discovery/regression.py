@@ -8,7 +8,10 @@ batched over pairs as ``[pairs, n, features]`` design matrices.
 **Conditioning set** (``test="conditional"``, as in the categorical conditional test of
 :mod:`~torchrl_grader.discovery.independence`): state ``u_t -> v_{t+1}`` (``u != v``) given
 ``(v_t, a_t)`` (every action node), ``v_t -> v_{t+1}`` given ``a_t``, action ``a_t -> v_{t+1}``
-given ``v_t``. ``test="marginal"`` conditions on nothing.
+given ``v_t``. ``test="marginal"`` conditions on nothing. ``conditioning="all"``: every pair
+``u_t -> v_{t+1}`` given all the other sources (leave-one-covariate-out); the restricted model of
+``u`` is then shared by every target, and both models get ``block_features`` random features of
+each source node alone (the same columns whether the node is in ``Z`` or is the source).
 
 **Models.** Every input is standardised column-wise (categorical nodes enter as their one-hot
 columns; the target ``Y = v_{t+1}`` of a categorical node is its one-hot vector). With ``D``
@@ -59,11 +62,36 @@ import torch
 
 from ..graph import NodeLayout
 
-__all__ = ["regression_pvalues", "conditioning_sets"]
+__all__ = ["regression_pvalues", "conditioning_sets", "CONDITIONING", "FEATURE_DEFAULTS"]
 
 
-def conditioning_sets(layout: NodeLayout, test: str = "conditional") -> dict[tuple[int, int], list[int]]:
-    """Source indices (rows of the adjacency) conditioned on for every ``(source, target)`` pair."""
+CONDITIONING = ("target", "all")
+
+# Feature defaults per conditioning rule (``None`` arguments of :func:`regression_pvalues`):
+# restricted-model frequencies ``min(z_features, n // z_per_sample)``, length scale, per-source
+# frequencies. "all" (~18 sources, ~36 conditioning dims on Crash) needs a much larger restricted
+# model than "target". Measured on Crash (benchmarks/discovery_continuous.py, 2 data sets of 2000
+# transitions, SHD): the "target" sizes plus 8 per-source frequencies 50 / 67; these 47 / 43.
+# bandwidth 0.5 gave 36 / 33 but is anti-conservative (false-positive rate 6 % at eta = 0.01, n = 2000,
+# in the calibration scenario of tests/test_discovery_continuous.py), so it is not the default.
+FEATURE_DEFAULTS = {
+    "target": {"z_features": 128, "z_per_sample": 16, "bandwidth": 1.0, "block_features": 0},
+    "all": {"z_features": 512, "z_per_sample": 4, "bandwidth": 1.0, "block_features": 8},
+}
+
+
+def conditioning_sets(layout: NodeLayout, test: str = "conditional",
+                      conditioning: str = "target") -> dict[tuple[int, int], list[int]]:
+    """Source indices (rows of the adjacency) conditioned on for every ``(source, target)`` pair.
+
+    ``conditioning="target"`` (default, the sets of the categorical conditional test): state
+    ``u -> v`` given ``(v_t, a_t)``, ``v -> v`` given ``a_t``, action ``a -> v`` given ``v_t``.
+    ``conditioning="all"``: every pair ``u -> v`` given all the other sources (every state and
+    action node but ``u``), the leave-one-covariate-out (Granger) comparison. With
+    ``test="marginal"`` every set is empty.
+    """
+    if conditioning not in CONDITIONING:
+        raise ValueError(f"Unknown conditioning {conditioning!r}; expected one of {CONDITIONING}.")
     m, na = layout.num_state, layout.num_action
     actions = list(range(m, m + na))
     out = {}
@@ -71,6 +99,8 @@ def conditioning_sets(layout: NodeLayout, test: str = "conditional") -> dict[tup
         for j in range(m):
             if test == "marginal":
                 out[i, j] = []
+            elif conditioning == "all":
+                out[i, j] = [q for q in range(m + na) if q != i]
             elif i >= m:
                 out[i, j] = [j]
             elif i == j:
@@ -123,12 +153,14 @@ def regression_pvalues(
     test: str = "conditional",
     mask: torch.Tensor | None = None,
     num_features: int = 24,
-    z_features: int = 128,
+    z_features: int | None = None,
     folds: int | None = None,
     ridge: float = 1e-3,
-    bandwidth: float = 1.0,
+    bandwidth: float | None = None,
     generator: torch.Generator | int | None = None,
     chunk_size: int = 32,
+    conditioning: str = "target",
+    block_features: int | None = None,
 ) -> torch.Tensor:
     """p-values of "source_t independent of target_{t+1} given the conditioning set" for every pair.
 
@@ -145,17 +177,22 @@ def regression_pvalues(
             get p-value 1. Default: all pairs.
         num_features (int): random Fourier frequencies ``D`` of the joint (source, conditioning set)
             features per pair. Default 24.
-        z_features (int): random Fourier frequencies of the restricted model (conditioning set
-            only), at most ``n // 16`` and at least ``num_features``. Default 128.
+        z_features (int, optional): random Fourier frequencies of the restricted model (conditioning
+            set only), at most ``n // 16`` (``n // 4`` with ``conditioning="all"``) and at least
+            ``num_features``. Default 128 (512 with ``conditioning="all"``).
         folds (int, optional): cross-fitting folds. Default ``None``: leave-one-out (``n`` folds),
             computed in closed form, the fastest and the limit that the calibration argument's
             symmetric case approaches as folds grow. An int ``k`` refits both models on ``k``
             folds (``k = n`` is leave-one-out, also in closed form).
         ridge (float): ridge penalty on the mean squared error (features are standardised).
-        bandwidth (float): length scale of the random features in units of the inputs' standard
+        bandwidth (float, optional): length scale of the random features in units of the inputs' standard
             deviation (times the square root of the input dimension).
         generator (torch.Generator or int, optional): source of the random features and folds; an int
             is a seed. Default: seed 0, so results are reproducible.
+        conditioning (str): ``"target"`` (default) or ``"all"``, see :func:`conditioning_sets`.
+        block_features (int, optional): per-source random frequencies (cos and sin) in both models.
+            Default 0 (8 with ``conditioning="all"``); ``None`` arguments take
+            :data:`FEATURE_DEFAULTS` of ``conditioning``.
         chunk_size (int): pairs per batched solve (bounds memory at about
             ``chunk_size * n * (3 D + widths)`` floats).
 
@@ -174,7 +211,17 @@ def regression_pvalues(
         [[1, 0], [0, 1], [1, 0]]
     """
     n = observation.shape[0]
+    if conditioning not in CONDITIONING:
+        raise ValueError(f"Unknown conditioning {conditioning!r}; expected one of {CONDITIONING}.")
+    defaults = FEATURE_DEFAULTS[conditioning]
+    z_features = defaults["z_features"] if z_features is None else z_features
+    bandwidth = defaults["bandwidth"] if bandwidth is None else bandwidth
+    block_features = defaults["block_features"] if block_features is None else block_features
     _check_args(num_features, folds, ridge, bandwidth, chunk_size, n)
+    if isinstance(block_features, bool) or not isinstance(block_features, int) or block_features < 0:
+        raise ValueError(f"block_features must be an int >= 0, got {block_features!r}.")
+    if isinstance(z_features, bool) or not isinstance(z_features, int) or z_features < 1:
+        raise ValueError(f"z_features must be an int >= 1, got {z_features!r}.")
     if test not in ("conditional", "marginal"):
         raise ValueError(f"Unknown test {test!r}; expected 'conditional' or 'marginal'.")
     m, na = layout.num_state, layout.num_action
@@ -190,7 +237,7 @@ def regression_pvalues(
     sources = list(cur) + list(acts)
     informative = torch.tensor([bool(b.abs().sum() > 0) for b in sources])
 
-    cond = conditioning_sets(layout, test)
+    cond = conditioning_sets(layout, test, conditioning)
     pairs = [(i, j) for i, j in torch.nonzero(mask).tolist() if informative[i] and bool(nxt[j].abs().sum() > 0)]
     pvalues = torch.ones(m + na, m, dtype=torch.float64)
     if not pairs:
@@ -206,7 +253,7 @@ def regression_pvalues(
     # n = 400 / 1000 / 2000; n / 8 gave 0.67 % / 0.27 % (too conservative) / 0.71 %; a fixed 64 gave
     # 3.6 % at n = 2000 (a restricted model too small for the data: anti-conservative). With
     # leave-one-out (the default) n / 16 gives 1.25 % / 0.80 % / 0.89 %.
-    dzf = max(d, min(z_features, n // 16))
+    dzf = max(d, min(z_features, n // defaults["z_per_sample"]))
     w_z = torch.randn(dz, dzf, generator=gen, dtype=torch.float64)
     w_x = torch.randn(dx, d, generator=gen, dtype=torch.float64)
     phase = torch.rand(dzf, generator=gen, dtype=torch.float64) * 2 * math.pi
@@ -215,6 +262,16 @@ def regression_pvalues(
     else:
         fold_of = torch.randperm(n, generator=gen) % folds
         held = [torch.nonzero(fold_of == k).flatten() for k in range(folds)]
+    # Per-source features (``block_features`` frequencies of each source node alone, scaled by its
+    # own width): the same columns for a node whether it is in the conditioning set or the source.
+    kb = block_features
+    block = []
+    if kb:
+        for src in sources:
+            wq = torch.randn(src.shape[1], kb, generator=gen, dtype=torch.float64) / (bandwidth * math.sqrt(src.shape[1]))
+            bq = torch.rand(kb, generator=gen, dtype=torch.float64) * 2 * math.pi
+            proj = torch.addmm(bq, src, wq).to(torch.float32)
+            block.append(torch.cat([torch.cos(proj), torch.sin(proj)], -1))
 
     # Pairs with the same conditioning set share the restricted design (one Gram matrix and
     # Cholesky factor, per fold or for leave-one-out); only the source's extra columns are per pair.
@@ -236,6 +293,8 @@ def regression_pvalues(
             restricted[:, 1:1 + dzc] = z
             torch.cos(proj_z, out=restricted[:, 1 + dzc:1 + dzc + dzf])
             torch.sin(proj_z, out=restricted[:, 1 + dzc + dzf:])
+            if kb:
+                restricted = torch.cat([restricted] + [block[q] for q in cset], -1)
         else:
             proj_z = phase32.expand(n, dzf)
             restricted = torch.ones(n, 1, dtype=f32)
@@ -243,14 +302,16 @@ def regression_pvalues(
         for start in range(0, len(members), chunk_size):
             chunk = members[start:start + chunk_size]
             c = len(chunk)
-            extra = torch.zeros(c, n, dx + d, dtype=f32)
+            extra = torch.zeros(c, n, dx + d + 2 * kb, dtype=f32)
             y = torch.zeros(c, n, dy, dtype=f32)
             for k, (i, j) in enumerate(chunk):
                 src = sources32[i]
                 extra[k, :, :src.shape[1]] = src
                 proj_x = torch.addmm(proj_z[:, :d], src, w_x32[:src.shape[1]],
                                      alpha=1.0 / (bandwidth * math.sqrt(src.shape[1])))
-                torch.cos(proj_x, out=extra[k, :, dx:])
+                torch.cos(proj_x, out=extra[k, :, dx:dx + d])
+                if kb:
+                    extra[k, :, dx + d:] = block[i]
                 y[k, :, :nxt32[j].shape[1]] = nxt32[j]
             if held is None:
                 stats = _loo_pvalues(fit, extra, y)
