@@ -52,6 +52,7 @@ from torchrl_grader import (
     RandomShootingPlanner,
     discover,
 )
+from torchrl_grader.discovery import CONDITIONING
 from torchrl_grader.envs import RoundRobinEnv
 from torchrl_grader.modules import BeamSearchPlanner, CategoricalCEMPlanner, EpsilonGreedyPlanner
 from torchrl_grader.modules.baselines import (
@@ -125,6 +126,8 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError(f"device={cfg.device!r} was asked for, but torch sees no CUDA device.")
     if cfg.discovery.test not in ("conditional", "marginal"):
         raise ValueError(f"discovery.test={cfg.discovery.test!r} is not one of ('conditional', 'marginal').")
+    if cfg.discovery.get("conditioning", "target") not in CONDITIONING:
+        raise ValueError(f"discovery.conditioning={cfg.discovery.conditioning!r} is not one of {CONDITIONING}.")
     if not 0.0 < cfg.discovery.eta < 1.0:
         raise ValueError(f"discovery.eta must lie in (0, 1), got {cfg.discovery.eta}.")
     if cfg.env.get("setting") is not None and cfg.env.setting not in ("I", "S", "C"):
@@ -317,7 +320,8 @@ def train(cfg: DictConfig) -> dict:
             data = random_episodes_data(train_env, cfg.discovery.offline_episodes, max_steps)
             graph.update_(discover(data, layout, eta=cfg.discovery.eta, test=cfg.discovery.test,
                                    min_samples=cfg.discovery.min_samples, screening=cfg.discovery.screening,
-                                   min_informative=cfg.discovery.min_informative))
+                                   min_informative=cfg.discovery.min_informative,
+                                   conditioning=cfg.discovery.get("conditioning", "target")))
             log.info("offline graph from %d random transitions: %d edges", data.numel(), graph.num_edges)
         history, env_steps, resumed_wall = run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
                                                         true_graph, logger, device)
@@ -423,6 +427,7 @@ def run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
             eta=cfg.discovery.eta, test=cfg.discovery.test, min_samples=cfg.discovery.min_samples,
             true_graph=true_graph, screening=cfg.discovery.screening,
             min_informative=cfg.discovery.min_informative, on_discovery=lambda g, m: picture(g, m),
+            conditioning=cfg.discovery.get("conditioning", "target"),
         )
         discovery.register(trainer)
 

@@ -48,6 +48,8 @@ class CausalDiscoveryHook(TrainerHookBase):
             (see :func:`~torchrl_grader.discovery.discover`). Default False.
         min_informative (int): keep edges whose test saw a rare event only (see
             :func:`~torchrl_grader.discovery.discover`). Default 0.
+        conditioning (str): conditioning sets of the regression test, ``"target"`` (default) or
+            ``"all"`` (see :func:`~torchrl_grader.discovery.discover`).
 
     Examples:
         >>> import torch
@@ -83,6 +85,7 @@ class CausalDiscoveryHook(TrainerHookBase):
         on_discovery: Callable[[CausalGraph, dict], None] | None = None,
         screening: bool = False,
         min_informative: int = 0,
+        conditioning: str = "target",
     ):
         if every_episodes < 1:
             raise ValueError(f"every_episodes must be >= 1, got {every_episodes}.")
@@ -98,6 +101,7 @@ class CausalDiscoveryHook(TrainerHookBase):
         self.test = test
         self.screening = screening
         self.min_informative = min_informative
+        self.conditioning = conditioning
         self.min_samples = min_samples
         self.true_graph = true_graph
         self.done_key = done_key
@@ -121,7 +125,8 @@ class CausalDiscoveryHook(TrainerHookBase):
         """Runs discovery now, updates the graph in place and returns the metrics."""
         data = self.recent()
         estimate = discover(data, self.graph.layout, eta=self.eta, test=self.test, min_samples=self.min_samples,
-                            screening=self.screening, min_informative=self.min_informative)
+                            screening=self.screening, min_informative=self.min_informative,
+                            conditioning=self.conditioning)
         self.graph.update_(estimate)
         self.num_discoveries += 1
         metrics: dict[str, float] = {"graph_edges": float(self.graph.num_edges), "discovery_samples": float(data.numel())}

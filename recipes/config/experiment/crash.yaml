@@ -18,3 +18,5 @@ planner:
   epsilon: 0.5
 discovery:
   window: 10000
+  # Condition every candidate edge on all other sources (README, Discovery: Crash SHD 84 -> 45).
+  conditioning: all
