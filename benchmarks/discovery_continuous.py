@@ -35,7 +35,7 @@ import torch
 
 from synthetic import random_graph, synthetic_transitions
 from torchrl_grader import CausalGraph, Node, NodeLayout, discover
-from torchrl_grader.discovery import conditioning_sets
+from torchrl_grader.discovery import CONDITIONING, conditioning_sets
 
 
 def _import_fcit():
@@ -50,14 +50,14 @@ def _import_fcit():
     return fcit, joblib
 
 
-def fcit_graph(data, layout: NodeLayout, eta: float, test: str = "conditional"):
+def fcit_graph(data, layout: NodeLayout, eta: float, test: str = "conditional", conditioning: str = "target"):
     """The graph FCIT gives with the same conditioning sets; returns (graph, seconds, NaN count)."""
     fcit, joblib = _import_fcit()
     obs, act, nxt = (data[k].reshape(-1, data[k].shape[-1]).double().numpy()
                      for k in ("observation", "action", ("next", "observation")))
     sl = layout.state_slices() + [slice(layout.state_dim + s.start, layout.state_dim + s.stop) for s in layout.action_slices()]
     src = np.concatenate([obs, act], -1)
-    cond = conditioning_sets(layout, test)
+    cond = conditioning_sets(layout, test, conditioning)
     m = layout.num_state
     adj = torch.zeros(m + layout.num_action, m, dtype=torch.bool)
     nans = 0
@@ -128,6 +128,9 @@ def main():
     p.add_argument("--env", choices=("synthetic", "crash"), default="synthetic",
                    help="crash: --seeds data sets of --transitions Crash transitions instead of synthetic data")
     p.add_argument("--setting", default="I", help="Crash setting (training split) with --env crash")
+    p.add_argument("--conditioning", choices=CONDITIONING, default="target",
+                   help="conditioning sets of both tests (discover's conditioning=): target = (v_t, a_t) style, "
+                        "all = every other source")
     p.add_argument("--threads", type=int, default=1, help="torch threads (FCIT runs sequentially)")
     args = p.parse_args()
     _import_fcit()
@@ -149,15 +152,15 @@ def main():
                          layout, true))
     pairs = (layout.num_state + layout.num_action) * layout.num_state
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {layout!r}; {runs[0][0].numel()} transitions, "
-          f"{pairs} candidate edges, eta={args.eta}, {len(runs)} data sets")
+          f"{pairs} candidate edges, eta={args.eta}, conditioning={args.conditioning}, {len(runs)} data sets")
     print(f"{'set':>3s} {'true':>5s} {'ours s':>8s} {'fcit s':>8s} {'ratio':>7s} {'SHD ours':>9s} {'SHD fcit':>9s} {'fcit NaN':>8s}")
     totals = np.zeros(4)
     for k, (data, lay, true) in enumerate(runs):
-        discover(data, lay, eta=args.eta)  # warm-up
+        discover(data, lay, eta=args.eta, conditioning=args.conditioning)  # warm-up
         t = time.perf_counter()
-        ours = discover(data, lay, eta=args.eta)
+        ours = discover(data, lay, eta=args.eta, conditioning=args.conditioning)
         t_ours = time.perf_counter() - t
-        theirs, t_fcit, nans = fcit_graph(data, lay, args.eta)
+        theirs, t_fcit, nans = fcit_graph(data, lay, args.eta, conditioning=args.conditioning)
         s_ours, s_fcit = ours.metrics(true)["shd"], theirs.metrics(true)["shd"]
         totals += (t_ours, t_fcit, s_ours, s_fcit)
         print(f"{k:3d} {true.num_edges:5d} {t_ours:8.3f} {t_fcit:8.2f} {t_fcit / t_ours:6.0f}x {s_ours:9d} {s_fcit:9d} {nans:8d}")
