@@ -66,6 +66,79 @@ def test_calibration_holds_at_larger_samples(n, reps):
     assert (torch.cat(alt) < ETA).double().mean().item() >= 0.95
 
 
+@pytest.mark.slow
+def test_conditioning_on_all_sources_calibration_and_power():
+    """conditioning="all" (every other source in the conditioning set) at the size of a discovery
+    window: measured false-positive rate 0.36 % (2 of 560) at eta = 0.01, 6.8 % at 0.05, power 100 %."""
+    layout, graph = _self_and_action_graph(8)
+    null, alt = [], []
+    for rep in range(10):
+        data = synthetic_transitions(layout, graph, 2000, seed=rep, noise=0.5)
+        p = _pvalues(data, layout, generator=rep, conditioning="all")
+        null.append(p[~graph.adjacency])
+        alt.append(p[graph.adjacency])
+    null, alt = torch.cat(null), torch.cat(alt)
+    assert (null < ETA).double().mean().item() <= 0.02
+    assert 0.02 <= (null < 0.05).double().mean().item() <= 0.10
+    assert (alt < ETA).double().mean().item() >= 0.95
+
+
+def test_conditioning_sets_all_sources():
+    from torchrl_grader.discovery import conditioning_sets
+
+    layout = NodeLayout([Node("x", 1, "continuous"), Node("c", 3)], [Node("a", 2, "continuous")])
+    target = conditioning_sets(layout)
+    assert target[0, 1] == [1, 2] and target[1, 1] == [2] and target[2, 1] == [1]
+    every = conditioning_sets(layout, conditioning="all")
+    assert every[0, 1] == [1, 2] and every[1, 1] == [0, 2] and every[2, 0] == [0, 1]
+    assert all(v == [] for v in conditioning_sets(layout, "marginal", "all").values())
+    with pytest.raises(ValueError, match="Unknown conditioning"):
+        conditioning_sets(layout, conditioning="some")
+
+
+def test_conditioning_on_all_sources_removes_edges_through_an_omitted_parent():
+    # y' depends on v only; x is a noisy copy of v. Given (y, a) x predicts y' (through v): the
+    # "target" sets keep the false edge x -> y, conditioning on all sources (v among them) drops it.
+    layout = NodeLayout([Node("v", 1, "continuous"), Node("x", 1, "continuous"), Node("y", 1, "continuous")],
+                        [Node("a", 1, "continuous")])
+    g = torch.Generator().manual_seed(0)
+    n = 1500
+    v = torch.randn(n, 1, generator=g)
+    x = v + 0.3 * torch.randn(n, 1, generator=g)
+    y, a = torch.randn(n, 1, generator=g), torch.randn(n, 1, generator=g)
+    nxt = torch.cat([v + 0.5 * torch.randn(n, 1, generator=g), x + 0.5 * torch.randn(n, 1, generator=g),
+                     torch.sin(2 * v) + 0.3 * torch.randn(n, 1, generator=g)], -1)
+    data = TensorDict({"observation": torch.cat([v, x, y], -1), "action": a, ("next", "observation"): nxt}, [n])
+    assert _pvalues(data, layout)[1, 2] < ETA
+    p = _pvalues(data, layout, conditioning="all")
+    assert p[1, 2] > ETA and p[0, 2] < ETA
+
+
+def test_conditioning_on_all_sources_mixed_layout():
+    # Categorical targets (one-hot regression) with continuous and categorical sources.
+    layout = NodeLayout([Node("p", 2, "continuous"), Node("c", 3), Node("q", 1, "continuous")],
+                        [Node("a", 2, "continuous"), Node("b", 2)])
+    true = random_graph(layout, p_edge=0.35, seed=4)
+    data = synthetic_transitions(layout, true, 1500, seed=1, correlation=0.0)
+    est = discover(data, layout, conditioning="all")
+    assert est.metrics(true)["shd"] <= 2
+    p = independence_pvalues(data, layout, conditioning="all")
+    assert torch.isfinite(p).all() and ((p >= 0) & (p <= 1)).all()
+    assert not torch.equal(p, independence_pvalues(data, layout))
+
+
+def test_conditioning_all_needs_the_regression_test_on_categorical_layouts():
+    from test_discovery import synthetic
+
+    data, layout, _ = synthetic(500, seed=0)
+    with pytest.raises(ValueError, match="needs the regression test"):
+        discover(data, layout, conditioning="all")
+    with pytest.raises(ValueError, match="Unknown conditioning"):
+        discover(data, layout, conditioning="every")
+    g = discover(data, layout, conditioning="all", categorical_pairs="regression")
+    assert g.adjacency.shape == (layout.num_state + layout.num_action, layout.num_state)
+
+
 def test_naive_error_difference_would_be_conservative():
     # The design choice the module docstring argues: a t-test of the held-out error difference
     # finds no false positive at all, i.e. it is far from calibrated; ours has mean ~0 under the null.

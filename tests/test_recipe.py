@@ -63,6 +63,7 @@ def test_unknown_config_key_is_rejected():
     ("env.setting=X", r"env.setting='X' is not one of \('I', 'S', 'C'\)"),
     ("discovery.test=fisher", "discovery.test='fisher' is not one of"),
     ("discovery.eta=1.5", r"discovery.eta must lie in \(0, 1\)"),
+    ("discovery.conditioning=granger", "discovery.conditioning='granger' is not one of"),
     ("eval.final_episodes=0", "eval.final_episodes must be a positive integer"),
     ("planner.num_candidates=-3", "planner.num_candidates must be a positive integer"),
     ("planner.epsilon=2", r"planner.epsilon must lie in \[0, 1\]"),
@@ -103,6 +104,11 @@ def test_tiny_runs_on_stack_and_unlock(tmp_path, experiment, setting):
     assert 0.0 <= summary["success_rate"] <= 1.0 and summary["env_steps"] >= 8
     assert json.loads((tmp_path / "true_graph.json").read_text())  # the env's derived graph
     assert (tmp_path / "graph.png").stat().st_size > 0
+
+
+def test_crash_preset_conditions_on_all_sources():
+    assert config(["+experiment=crash"]).discovery.conditioning == "all"
+    assert config([]).discovery.conditioning == "target"
 
 
 def test_tiny_run_on_crash_discovers_a_mixed_graph(tmp_path):
