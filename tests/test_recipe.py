@@ -106,8 +106,9 @@ def test_tiny_runs_on_stack_and_unlock(tmp_path, experiment, setting):
     assert (tmp_path / "graph.png").stat().st_size > 0
 
 
-def test_crash_preset_conditions_on_all_sources():
-    assert config(["+experiment=crash"]).discovery.conditioning == "all"
+def test_conditioning_key_defaults_to_target_and_opts_in():
+    assert config(["+experiment=crash"]).discovery.conditioning == "target"
+    assert config(["+experiment=crash", "discovery.conditioning=all"]).discovery.conditioning == "all"
     assert config([]).discovery.conditioning == "target"
 
 

@@ -18,5 +18,7 @@ planner:
   epsilon: 0.5
 discovery:
   window: 10000
-  # Condition every candidate edge on all other sources (README, Discovery: Crash SHD 84 -> 45).
-  conditioning: all
+  # conditioning: all (every candidate edge given all other sources) took the Crash SHD from 84 to
+  # 45 on benchmark data, but its false-positive rate is 3.4 % at n = 400 (README, Discovery), and
+  # a run's early discoveries see windows that small: opt in with discovery.conditioning=all.
+  conditioning: target
