@@ -134,7 +134,8 @@ def test_screening_keeps_both_of_two_equivalent_parents():
 def test_screening_on_stack_halves_the_false_positives_without_new_misses():
     import grader_envs
 
-    env = grader_envs.StackEnv(setting="I", split="train")
+    # Untied slots: the property is the tests' own (tied slots mirror every edge over the slots).
+    env = grader_envs.StackEnv(setting="I", split="train", tied_slots=False)
     rng = np.random.default_rng(0)
     obs, act, nxt, ep = [], [], [], 0
     while len(obs) < 1500:

@@ -345,9 +345,11 @@ class CausalGraph:
     def tied(self) -> "CausalGraph":
         """A new graph where every instance of a tied node type (``layout.tied``) has the union of
         the instances' parent sets, mapped to itself: an edge ``s -> t_k`` becomes ``s -> t_j`` for
-        every instance ``j`` when ``s`` is untied, and ``s_j -> t_j`` when ``s`` is the same
-        instance's member of another tied group (or ``t_k`` itself). Edges between different
-        instances are kept as they are. Without tied groups, a copy.
+        every instance ``j`` when ``s`` is untied, and an edge ``s_i -> t_k`` from instance ``i``
+        of a tied group becomes ``s_{j-(k-i)} -> t_j`` for every ``j`` whose partner exists: the
+        same-instance member (``i = k``, e.g. a door's row for its state) and the instance at the
+        same offset (``i = k - 1``: Stack's "slot below"). With two instances per group an edge
+        between different instances has no other image. Without tied groups, a copy.
 
         Examples:
             >>> layout = NodeLayout([Node("x", 2), Node("d0", 2), Node("d1", 2)], [Node("u", 2)],
@@ -368,10 +370,10 @@ class CausalGraph:
             for s in torch.nonzero(self.adjacency[:, t]).flatten().tolist():
                 if names[s] in member:
                     gs, ks = member[names[s]]
-                    if ks != kt:
-                        continue
-                    for j in range(min(len(groups[gs]), len(groups[gt]))):
-                        adj[names.index(groups[gs][j]), names.index(groups[gt][j])] = True
+                    d = kt - ks  # instance offset of the edge, kept for every instance
+                    for j in range(len(groups[gt])):
+                        if 0 <= j - d < len(groups[gs]):
+                            adj[names.index(groups[gs][j - d]), names.index(groups[gt][j])] = True
                 else:
                     for j in range(len(groups[gt])):
                         adj[s, names.index(groups[gt][j])] = True

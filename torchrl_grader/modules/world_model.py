@@ -111,6 +111,11 @@ class CausalWorldModel(NodeWorldModelBase):
         # source maps to its canonical (first) instance, every target to a parameter slot.
         canon = layout.canonical_index()
         self._canon = canon
+        # Instance number of every source within its tied group (None if untied).
+        self._instance: list[int | None] = [None] * s
+        for group in layout.tied:
+            for k, name in enumerate(group):
+                self._instance[layout.source_names.index(name)] = k
         # Every value of every categorical source gets one row of a global value table.
         offsets, v = torch.zeros(s, dtype=torch.long), 0
         for i in self._src_cat:
@@ -255,8 +260,16 @@ class CausalWorldModel(NodeWorldModelBase):
 
     def _parents(self, others: torch.Tensor, j: int) -> list[int]:
         """Parents of target ``j`` other than itself, in GRU input order: by canonical source index
-        (so tied instances read their parents in the same roles), then by index."""
-        return sorted(torch.nonzero(others[:, j]).flatten().tolist(), key=lambda i: (self._canon[i], i))
+        (so tied instances read their parents in the same roles), then, among instances of one
+        tied type, by their instance offset from ``j`` (nearest first: Stack's "slot below" is the
+        first colour input of every slot whatever else was discovered), then by index."""
+        inst = self._instance
+        def key(i):
+            if inst[i] is None or inst[j] is None:
+                return (self._canon[i], 0, 0, i)
+            d = inst[j] - inst[i]
+            return (self._canon[i], abs(d), -d, i)
+        return sorted(torch.nonzero(others[:, j]).flatten().tolist(), key=key)
 
     def _plan(self, targets: list[int], own, others, device, skip: dict | None = None):
         """Recursion plan of ``targets``; ``skip[j]`` leading parents of ``j`` are already folded
