@@ -351,3 +351,22 @@ def test_code_predict_equals_argmax_of_the_parameters(case):
         assert torch.equal(fast, ref)
     with torch.enable_grad():  # with gradients: the parameter path
         assert torch.equal(model.predict(obs, act), ref)
+
+
+def test_tied_chain_edges_are_mirrored_by_offset_and_read_in_the_same_role():
+    """Three tied slots: an edge ``s0 -> s1`` ("the slot below") becomes ``s1 -> s2`` too, an edge
+    ``s0 -> s2`` (offset 2) has no other image, a same-instance edge is mirrored to every slot;
+    and every slot's GRU reads its nearest tied parent first, whatever else it has."""
+    nodes = [Node(f"s{i}", 3) for i in range(3)]
+    layout = NodeLayout(nodes, [Node("u", 2)], tied=[("s0", "s1", "s2")])
+    g = CausalGraph.from_edges(layout, [("s0", "s1"), ("s0", "s2"), ("u", "s1"), ("s1", "s1")]).tied()
+    assert set(g.edges()) == {("s0", "s1"), ("s1", "s2"), ("s0", "s2"), ("u", "s0"), ("u", "s1"), ("u", "s2"),
+                              ("s0", "s0"), ("s1", "s1"), ("s2", "s2")}
+    model = CausalWorldModel(layout, g, hidden_size=8)
+    names = layout.source_names
+    order = lambda j: [names[i] for i in model._parents(model._structure()["others"], j)]
+    assert order(1) == ["s0", "u"]
+    assert order(2) == ["s1", "s0", "u"]  # the slot below first, then the one under it
+    # Two instances per group (Unlock's doors): a cross-instance edge has no other image.
+    two = NodeLayout([Node("d0", 2), Node("d1", 2)], [Node("u", 2)], tied=[("d0", "d1")])
+    assert set(CausalGraph.from_edges(two, [("d0", "d1")]).tied().edges()) == {("d0", "d1")}
