@@ -28,3 +28,16 @@ def test_grader_learns_chemistry_5_objects_chain(tmp_path, setting, threshold):
     random = train([f"env.setting={setting}", "graph_mode=random_policy", "eval.final_episodes=100",
                     "progress_bar=false", "logger.wandb=false", f"run_dir={tmp_path / 'random'}"])
     assert random["success_rate"] < 0.2
+
+
+@pytest.mark.slow
+def test_tied_slots_make_stack_composition_work(tmp_path):
+    """Stack-C (training goals of 1-2 objects, test goals of 1-5): with the slots tied, what the
+    low slots teach holds for the high ones. Measured on the project CPU, seed 0, 100 training
+    episodes: tied 1.00, untied 0.61 (100 test episodes each)."""
+    common = ["+experiment=stack", "env.setting=C", "seed=0", "train_episodes=100", "eval.every_episodes=100",
+              "eval.final_episodes=100", "progress_bar=false", "logger.wandb=false"]
+    tied = train(common + [f"run_dir={tmp_path / 'tied'}"])
+    untied = train(common + ["env.tied_slots=false", f"run_dir={tmp_path / 'untied'}"])
+    assert tied["success_rate"] >= 0.9
+    assert untied["success_rate"] <= tied["success_rate"] - 0.2
