@@ -73,6 +73,11 @@ METHODS: dict[str, tuple[str, list[str]]] = {
     "random": ("grader.py", ["graph_mode=random_policy"]),
 }
 BASELINES = ("sac", "icin", "pets", "ticsa", "icil", "gnn")
+# Methods that run Stack with tied slots (``env.tied_slots``): those whose world model reads a
+# sparse graph (discovered, oracle). Tied slots need one: on a full graph every slot's shared
+# mechanism reads its neighbours in different roles and nothing is learnt (GRADER's own full-graph
+# ablation: 1 % with tied slots, 83 % untied), so every other method keeps one model per slot.
+TIED_STACK_METHODS = ("grader", "offline", "true", "random")
 LABELS = {"sac": "SAC", "icin": "ICIN", "pets": "PETS", "ticsa": "TICSA", "icil": "ICIL", "gnn": "GNN",
           "score": "Score", "full": "Full", "offline": "Offline", "grader": "GRADER", "true": "True graph (oracle)",
           "random": "Random policy"}
@@ -123,6 +128,8 @@ class Job:
     def command(self, out: pathlib.Path, overrides: list[str]) -> list[str]:
         script, method_overrides = METHODS[self.method]
         selection = [*method_overrides, *task_overrides(self.task, script)]
+        if self.task.startswith("Stack-") and self.method not in TIED_STACK_METHODS:
+            selection.append("env.tied_slots=false")
         return [sys.executable, str(RECIPES / script), *selection, f"seed={self.seed}",
                 *applicable(script, selection, overrides), "progress_bar=false", f"hydra.run.dir={self.run_dir(out)}"]
 

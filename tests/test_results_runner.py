@@ -154,6 +154,15 @@ def test_overrides_reach_only_the_recipes_that_have_the_key():
     assert "planner.horizon=2" not in sac and "eval.episodes=1" in sac and "env=stack" in sac
 
 
+def test_stack_slots_are_tied_only_for_sparse_graph_methods():
+    runner = load_runner()
+    cmd = lambda task, method: runner.Job(task, method, 0).command(pathlib.Path("out"), [])
+    for method in runner.METHODS:
+        untied = "env.tied_slots=false" in cmd("Stack-C", method)
+        assert untied == (method not in ("grader", "offline", "true", "random")), method
+        assert "env.tied_slots=false" not in cmd("Chemistry-OOD-chain", method)
+
+
 def test_an_interrupted_run_is_resumed_from_its_checkpoint(tmp_path):
     runner = load_runner()
     out = tmp_path / "runs"
