@@ -9,8 +9,13 @@ moves in four absolute directions, picks up the key from a neighbouring cell and
 neighbouring door (the paper's state has no agent direction, so "in front" is "next to").
 
 Room
-    ``size`` x ``size`` free cells (default 5) inside walls; the door(s) sit in the right wall, the
-    key and the agent in the room. Moving into the key, a wall or a door is blocked.
+    ``size`` x ``size`` free cells (default 4) inside walls; the door(s) sit in the right wall, the
+    key and the agent in the room. Moving into the key, a wall or a door is blocked. The default is
+    the room of minigrid's own ``MiniGrid-Unlock-v0`` (``room_size=6``: 6 x 6 cells with the walls,
+    4 x 4 free), which the paper's state dimension also fits: 110 = 3 x 36 + 2, one-hot positions
+    of the agent, the key and the door over a 6 x 6 grid plus a two-valued door status. (Measured:
+    with the oracle graph, seed 0, the recipe reaches 93.0 % with ``size=4`` and 27.0 % with
+    ``size=5``, where the world model has to learn "next to" for 25 x 25 cell pairs.)
 
 Action (one categorical node, 6 values)
     ``0..3`` move right / down / left / up (minigrid's direction order), ``4`` pick up the key if it
@@ -18,7 +23,7 @@ Action (one categorical node, 6 values)
     lists these six operations; its configuration table says 8 (minigrid's own action set has 7);
     this env follows the text.
 
-State (8 categorical nodes, 42 dims for ``size=5``)
+State (8 categorical nodes, 36 dims for ``size=4``, 42 for ``size=5``)
     ``agent_x``, ``agent_y`` (``size``), ``key_x``, ``key_y`` (``size + 1``: the last value means
     *held*), and for each of the two door slots ``door{d}_y`` (``size + 1``: the last value means
     *absent*) and ``door{d}_state`` (4: locked, closed, open, absent). The second door slot is always
@@ -80,7 +85,7 @@ class UnlockEnv(MiniGridEnv):
     Args:
         setting (str): ``"I"``, ``"S"`` or ``"C"``.
         split (str): ``"train"`` or ``"test"``.
-        size (int): free cells per side of the room. Default 5.
+        size (int): free cells per side of the room. Default 4 (minigrid's Unlock room).
         max_steps (int): episode length limit. Default 15.
         end_on_success (bool, optional): whether reaching the goal ends the episode
             (``terminated``). Default: on the test split only; training episodes go on to
@@ -94,12 +99,12 @@ class UnlockEnv(MiniGridEnv):
         >>> env = gym.make("grader/Unlock-C-test-v0")
         >>> obs, info = env.reset(seed=0)
         >>> obs["observation"].shape, obs["desired_goal"].shape, env.unwrapped.num_doors
-        ((42,), (8,), 2)
+        ((36,), (8,), 2)
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
 
-    def __init__(self, setting: str = "I", split: str = "train", size: int = 5, max_steps: int = 15,
+    def __init__(self, setting: str = "I", split: str = "train", size: int = 4, max_steps: int = 15,
                  end_on_success: bool | None = None, render_mode: str | None = None):
         if setting not in SETTINGS:
             raise ValueError(f"Unknown setting {setting!r} for Unlock; expected one of {SETTINGS}.")

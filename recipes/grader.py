@@ -321,7 +321,8 @@ def train(cfg: DictConfig) -> dict:
             graph.update_(discover(data, layout, eta=cfg.discovery.eta, test=cfg.discovery.test,
                                    min_samples=cfg.discovery.min_samples, screening=cfg.discovery.screening,
                                    min_informative=cfg.discovery.min_informative,
-                                   conditioning=cfg.discovery.get("conditioning", "target")))
+                                   conditioning=cfg.discovery.get("conditioning", "target"),
+                                   interactions=cfg.discovery.get("interactions", False)))
             log.info("offline graph from %d random transitions: %d edges", data.numel(), graph.num_edges)
         history, env_steps, resumed_wall = run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
                                                         true_graph, logger, device)
@@ -428,6 +429,7 @@ def run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
             true_graph=true_graph, screening=cfg.discovery.screening,
             min_informative=cfg.discovery.min_informative, on_discovery=lambda g, m: picture(g, m),
             conditioning=cfg.discovery.get("conditioning", "target"),
+            interactions=cfg.discovery.get("interactions", False),
         )
         discovery.register(trainer)
 

@@ -189,3 +189,87 @@ def test_min_informative_keeps_the_causes_of_a_rare_event():
     assert {e for e in kept if e[1] != "door"} == {e for e in plain if e[1] != "door"}
     with pytest.raises(ValueError, match="min_informative"):
         discover(data, layout, min_informative=-1)
+
+
+def _equality_data(n=3000, seed=0, k=4):
+    """A door that opens where ``row == door_row`` (both uniform) and the action toggles; ``z`` a
+    distractor that moves on its own: neither row alone is dependent on the door's next state."""
+    g = torch.Generator().manual_seed(seed)
+    row, door_row, z = (torch.randint(k, (n,), generator=g) for _ in range(3))
+    door = torch.randint(2, (n,), generator=g)
+    a = torch.randint(2, (n,), generator=g)
+    opens = (row == door_row) & (a == 1)
+    oh = lambda c, size=k: torch.nn.functional.one_hot(c, size).float()
+    layout = NodeLayout([Node("row", k), Node("door_row", k), Node("door", 2), Node("z", k)], [Node("a", 2)])
+    nxt_z = torch.where(torch.rand(n, generator=g) < 0.5, z, torch.randint(k, (n,), generator=g))
+    data = TensorDict({
+        "observation": torch.cat([oh(row), oh(door_row), oh(door, 2), oh(z)], -1), "action": oh(a, 2),
+        ("next", "observation"): torch.cat([oh(row), oh(door_row), oh(torch.where(opens, 1, door), 2), oh(nxt_z)], -1),
+    }, [n])
+    true = CausalGraph.from_edges(layout, [("row", "row"), ("door_row", "door_row"), ("z", "z"), ("door", "door"),
+                                           ("row", "door"), ("door_row", "door"), ("a", "door")])
+    return data, layout, true
+
+
+def test_interactions_find_two_parents_that_act_only_together():
+    data, layout, true = _equality_data()
+    plain = set(discover(data, layout).edges())
+    found = discover(data, layout, interactions=True)
+    assert ("row", "door") not in plain and ("door_row", "door") not in plain  # invisible one at a time
+    assert found.metrics(true)["shd"] == 0  # both found, the distractor z not
+    # Screening would remove each of the two given the other's absence of marginal effect: the
+    # edges the interaction search adds are exempt from it.
+    assert set(discover(data, layout, interactions=True, screening=True).edges()) >= {("row", "door"), ("door_row", "door")}
+    with pytest.raises(ValueError, match="interactions"):
+        discover(TensorDict({"observation": torch.randn(50, 1), "action": torch.eye(2)[torch.randint(2, (50,))],
+                             ("next", "observation"): torch.randn(50, 1)}, [50]),
+                 NodeLayout([Node("x", 1, "continuous")], [Node("a", 2)]), interactions=True)
+
+
+def test_interactions_false_positive_rate_on_independent_nodes():
+    """Six nodes that each move on their own (no cross edges): the Bonferroni-corrected search adds
+    few of the 30 absent edges over 10 data sets (expected at most eta = 1 % of them each)."""
+    k, m, n = 3, 6, 2000
+    layout = NodeLayout([Node(f"x{i}", k) for i in range(m)], [Node("a", 2)])
+    added = 0
+    for seed in range(10):
+        g = torch.Generator().manual_seed(100 + seed)
+        s = torch.randint(k, (n, m), generator=g)
+        a = torch.randint(2, (n,), generator=g)
+        stay = torch.rand(n, m, generator=g) < 0.6
+        nxt = torch.where(stay, s, (s + 1 + a[:, None]) % k)
+        oh = lambda c: torch.nn.functional.one_hot(c, k).float().flatten(-2)
+        data = TensorDict({"observation": oh(s), "action": torch.nn.functional.one_hot(a, 2).float(),
+                           ("next", "observation"): oh(nxt)}, [n])
+        plain = discover(data, layout).adjacency
+        both = discover(data, layout, interactions=True).adjacency
+        assert bool((both >= plain).all())  # the search only adds
+        added += int((both & ~plain)[:m].sum())
+    assert added <= 6  # of 300 absent state edges; 1 % would be 3
+
+
+def test_interactions_recover_unlock_doors_parents():
+    """Unlock-I training data (half expert, half uniform actions): the door's row and the agent's
+    row act only together; the interaction search recovers them (recall from about 0.7 to above
+    0.9 at unchanged precision)."""
+    from grader_envs import UnlockEnv
+
+    env = UnlockEnv(setting="I", split="train", size=4)
+    rng = np.random.default_rng(0)
+    obs, act, nxt = [], [], []
+    for ep in range(200):
+        o, _ = env.reset(seed=ep)
+        for _ in range(15):
+            a = env.expert_action() if rng.random() < 0.5 else int(rng.integers(6))
+            o2, _, term, trunc, _ = env.step(a)
+            obs.append(o["observation"]), act.append(np.eye(6)[a]), nxt.append(o2["observation"])
+            o = o2
+            if term or trunc:
+                break
+    data = TensorDict({"observation": torch.as_tensor(np.array(obs)), "action": torch.as_tensor(np.array(act)).float(),
+                       ("next", "observation"): torch.as_tensor(np.array(nxt))}, [len(obs)])
+    plain = discover(data, env.node_layout).metrics(env.true_graph)
+    found = discover(data, env.node_layout, interactions=True)
+    metrics = found.metrics(env.true_graph)
+    assert plain["recall"] < 0.8 and metrics["recall"] > 0.9 and metrics["precision"] >= 0.95
+    assert {("agent_y", "door0_state"), ("door0_y", "door0_state")} <= set(found.edges())

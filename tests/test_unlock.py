@@ -17,7 +17,7 @@ def test_is_a_minigrid_env_with_its_objects():
     assert isinstance(env, MiniGridEnv)
     kinds = {type(env.grid.get(x, y)).__name__ for x in range(env.width) for y in range(env.height)}
     assert {"Wall", "Door", "Key"} <= kinds
-    assert env.node_layout.state_dim == 42 and env.node_layout.action_dim == 6
+    assert env.node_layout.state_dim == 36 and env.node_layout.action_dim == 6  # size=4
 
 
 def test_minigrid_step_equals_pure_transition():
@@ -119,9 +119,10 @@ def layouts(setting, split, n=2000):
 def test_setting_S_key_in_door_row_only_in_training():
     train, test = layouts("S", "train"), layouts("S", "test")
     assert (train[:, 0] == train[:, 1]).all()
+    n = UnlockEnv().size
     same = (test[:, 0] == test[:, 1]).mean()
-    assert 0.12 < same < 0.3  # rows independent at test: about 1/5
-    table = np.zeros((5, 5))
+    assert abs(same - 1 / n) < 0.06  # rows independent at test: about 1 / size
+    table = np.zeros((n, n))
     np.add.at(table, (test[:, 0], test[:, 1]), 1)
     assert chi2_contingency(table).pvalue > 1e-3
 
@@ -136,8 +137,9 @@ def test_setting_C_second_door_only_at_test():
 
 def test_setting_I_train_and_test_agree():
     train, test = layouts("I", "train"), layouts("I", "test")
+    n = UnlockEnv().size
     for col in (0, 1):
-        k = np.stack([np.bincount(train[:, col], minlength=5), np.bincount(test[:, col], minlength=5)])
+        k = np.stack([np.bincount(train[:, col], minlength=n), np.bincount(test[:, col], minlength=n)])
         assert chi2_contingency(k).pvalue > 1e-3
 
 
@@ -149,7 +151,7 @@ def test_checkers_render_and_seeding():
     before = env.render().copy()
     env.step(env.expert_action())
     after = env.render()
-    assert before.shape == (7 * 32, 7 * 32, 3) and (before != after).any()
+    assert before.shape == ((env.size + 2) * 32, (env.size + 2) * 32, 3) and (before != after).any()
     a, b = UnlockEnv(), UnlockEnv()
     oa, _ = a.reset(seed=5)
     ob, _ = b.reset(seed=5)

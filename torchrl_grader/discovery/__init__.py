@@ -7,11 +7,13 @@ from ..graph import CausalGraph, NodeLayout
 import torch
 
 from ..graph import Node
-from .independence import STATISTICS, TESTS, categorical_pvalues, informative_counts, screen_state_parents
+from .independence import (STATISTICS, TESTS, categorical_pvalues, informative_counts, interaction_parents,
+                           screen_state_parents)
 from .regression import CONDITIONING, conditioning_sets, regression_pvalues
 
 __all__ = ["discover", "independence_pvalues", "categorical_pvalues", "regression_pvalues", "conditioning_sets",
-           "TESTS", "STATISTICS", "CATEGORICAL_PAIRS", "DEFAULT_TEST", "CONDITIONING"]
+           "TESTS", "STATISTICS", "CATEGORICAL_PAIRS", "DEFAULT_TEST", "CONDITIONING", "interaction_parents",
+           "screen_state_parents", "informative_counts"]
 
 
 CATEGORICAL_PAIRS = ("chi2", "regression")
@@ -116,6 +118,7 @@ def discover(
     min_informative: int = 0,
     conditioning: str = "target",
     block_features: int | None = None,
+    interactions: bool = False,
 ) -> CausalGraph:
     """Estimates the transition causal graph from a batch of transitions.
 
@@ -160,6 +163,14 @@ def discover(
             on an all-categorical layout unless ``categorical_pairs="regression"``.
         block_features (int, optional): random frequencies of each source node alone, added to
             both models of the regression test (default per ``conditioning``: 0 / 8).
+        interactions (bool): after the first-level test, add a state edge ``u -> v`` that shows
+            only given a third state node ``w`` (``u_t`` vs ``v_{t+1}`` given ``(v_t, a_t, w_t)``,
+            Bonferroni over the ``M - 2`` partners; see
+            :func:`~torchrl_grader.discovery.independence.interaction_parents`): two sources that
+            act only together, e.g. Unlock's door opens where the agent's row equals the door's
+            row, so neither row alone is dependent on the door's next state. Screening does not
+            remove the edges this adds (it would: each of the two is independent of the target
+            given a third parent). All-categorical layouts, ``test="conditional"``. Default False.
         min_informative (int): keep an edge whose conditional test has seen at least one but fewer
             than this many *events* (samples whose target's next value is not the one its stratum
             usually gives, :func:`~torchrl_grader.discovery.independence.informative_counts`): a
@@ -206,13 +217,20 @@ def discover(
     keep = pvalues < eta
     if not isinstance(min_informative, int) or isinstance(min_informative, bool) or min_informative < 0:
         raise ValueError(f"min_informative must be an int >= 0, got {min_informative!r}.")
-    if screening or min_informative:
+    if screening or min_informative or interactions:
         if not layout.all_categorical or test != "conditional":
-            raise ValueError("screening and min_informative need an all-categorical layout and test='conditional'.")
+            raise ValueError("screening, min_informative and interactions need an all-categorical layout and "
+                             "test='conditional'.")
         obs, act, nxt = (data.get(k).reshape(-1, data.get(k).shape[-1]).cpu()
                          for k in ("observation", "action", ("next", "observation")))
+        added = torch.zeros_like(keep)
+        if interactions:
+            # Tested on the first-level edges, so that an edge screening removes (a proxy) is not
+            # found again through a partner.
+            added = interaction_parents(obs, act, nxt, layout, keep, eta=eta, statistic=statistic)[0] & ~keep
         if screening:
             keep = screen_state_parents(obs, act, nxt, layout, keep, eta=eta, statistic=statistic)
+        keep = keep | added
         if min_informative:
             # Too little evidence either way: keep the edge (a rare event, e.g. a door that opened
             # twice, must not lose its causes before the data can show them).

@@ -30,7 +30,7 @@ import torch
 
 from ..graph import NodeLayout
 
-__all__ = ["categorical_pvalues", "TESTS", "STATISTICS"]
+__all__ = ["categorical_pvalues", "screen_state_parents", "interaction_parents", "informative_counts", "TESTS", "STATISTICS"]
 
 TESTS = ("marginal", "conditional")
 STATISTICS = ("pearson", "g")
@@ -298,3 +298,68 @@ def informative_counts(observation, action, next_observation, layout) -> torch.T
     out[diag, diag] = events(joint[:, None].expand(n, m))  # v -> v given a
     out[m:] = events(cur)[None, :]  # a -> v given v
     return out
+
+
+def interaction_parents(observation, action, next_observation, layout, keep: torch.Tensor, *, eta: float,
+                        statistic: str = "pearson", max_pairs: int = 4096):
+    """Order-1 search for state parents that act only together with another node, vectorised.
+
+    A source whose effect on a target depends on the value of a second node can be independent of
+    the target's next value on its own: a door opens where the agent's row *equals* the door's
+    row, and with the door's row uniform, neither row alone changes the chance that the door
+    opens. The first-level test cannot see such a pair; conditioning on the partner can. For every
+    state pair ``u -> v`` (``u != v``) that ``keep`` lacks and every other state node ``w``
+    (``w != u, v``), this tests ``u_t`` against ``v_{t+1}`` given ``(v_t, a_t, w_t)`` and adds the
+    edge when the smallest p-value over the ``M - 2`` partners, Bonferroni-corrected
+    (``min_w p * (M - 2) < eta``), rejects independence.
+
+    The correction pays for the number of partners tried. It does not remove a second source of
+    false positives: ``w_t`` is an effect of the state at ``t - 1``, so conditioning on it can
+    make a non-parent ``u_t`` informative about a true parent through their common history
+    (collider bias). This is why the search is opt-in; its effect on false positives is measured
+    in ``tests/test_discovery.py`` and the README ("Discovery").
+
+    Args:
+        keep (torch.Tensor): bool ``[M + N, M]``, the edges kept so far.
+
+    Returns:
+        ``(adjacency, pvalues)``: ``keep`` with the found edges added (a new tensor), and the
+        corrected p-values ``[M, M]`` of the state pairs tested (1.0 elsewhere). Action edges and
+        self edges are unchanged.
+    """
+    m = layout.num_state
+    out = keep.clone()
+    corrected = torch.ones(m, m, dtype=torch.float64)
+    if m < 3:
+        return out, corrected
+    cur = _codes(observation, layout.state)
+    nxt = _codes(next_observation, layout.state)
+    n = cur.shape[0]
+    kt = max(node.size for node in layout.state)
+    joint = torch.zeros(n, dtype=torch.long)
+    if layout.num_action:
+        act = _codes(action, layout.action)
+        for k, node in enumerate(layout.action):
+            joint = joint * node.size + act[:, k]
+    a_card = int(joint.max()) + 1
+    # Triples (u, w, v): u -> v missing, w any third state node.
+    missing = ~keep[:m].clone()
+    missing.fill_diagonal_(False)
+    eye = torch.eye(m, dtype=torch.bool)
+    triples = missing[:, None, :] & ~eye[:, :, None] & ~eye[None, :, :]  # [u, w, v]
+    u_idx, w_idx, v_idx = torch.nonzero(triples, as_tuple=True)
+    if u_idx.numel() == 0:
+        return out, corrected
+    pvals = torch.empty(u_idx.numel(), dtype=torch.float64)
+    for start in range(0, u_idx.numel(), max_pairs):
+        sl = slice(start, start + max_pairs)
+        u, w, v = u_idx[sl], w_idx[sl], v_idx[sl]
+        z = (cur[:, v] * a_card + joint[:, None]) * kt + cur[:, w]
+        stat, dof = _stratified(cur[:, u], nxt[:, v], z, kt, kt, statistic, False)
+        pvals[sl] = _pvalue(stat, dof)
+    table = torch.ones(m, m, m, dtype=torch.float64)
+    table[u_idx, w_idx, v_idx] = pvals
+    best = (table.amin(1) * (m - 2)).clamp_max(1.0)  # [u, v]
+    corrected[missing] = best[missing]
+    out[:m] |= missing & (best < eta)
+    return out, corrected

@@ -50,6 +50,8 @@ class CausalDiscoveryHook(TrainerHookBase):
             :func:`~torchrl_grader.discovery.discover`). Default 0.
         conditioning (str): conditioning sets of the regression test, ``"target"`` (default) or
             ``"all"`` (see :func:`~torchrl_grader.discovery.discover`).
+        interactions (bool): order-1 search for state parents that act only together with a
+            partner (see :func:`~torchrl_grader.discovery.discover`). Default False.
 
     Examples:
         >>> import torch
@@ -86,6 +88,7 @@ class CausalDiscoveryHook(TrainerHookBase):
         screening: bool = False,
         min_informative: int = 0,
         conditioning: str = "target",
+        interactions: bool = False,
     ):
         if every_episodes < 1:
             raise ValueError(f"every_episodes must be >= 1, got {every_episodes}.")
@@ -102,6 +105,7 @@ class CausalDiscoveryHook(TrainerHookBase):
         self.screening = screening
         self.min_informative = min_informative
         self.conditioning = conditioning
+        self.interactions = interactions
         self.min_samples = min_samples
         self.true_graph = true_graph
         self.done_key = done_key
@@ -126,7 +130,7 @@ class CausalDiscoveryHook(TrainerHookBase):
         data = self.recent()
         estimate = discover(data, self.graph.layout, eta=self.eta, test=self.test, min_samples=self.min_samples,
                             screening=self.screening, min_informative=self.min_informative,
-                            conditioning=self.conditioning)
+                            conditioning=self.conditioning, interactions=self.interactions)
         self.graph.update_(estimate)
         self.num_discoveries += 1
         metrics: dict[str, float] = {"graph_edges": float(self.graph.num_edges), "discovery_samples": float(data.numel())}

@@ -5,5 +5,6 @@ test: conditional     # conditional | marginal (the paper's)
 min_samples: 20
 conditioning: target  # target: (v_t, a_t) sets | all: every other source (continuous/mixed layouts)
 screening: false      # PC order-1 screening of state parents (see README, Discovery)
+interactions: false   # order-1 search for parents that act only with a partner (see README, Discovery)
 min_informative: 0    # keep the edges of targets with 1..min_informative-1 events (rare events)
 offline_episodes: 100 # random-policy episodes for graph_mode=offline

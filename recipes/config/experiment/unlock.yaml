@@ -22,3 +22,7 @@ planner:
   epsilon: 0.4
 discovery:
   window: 10000
+  # The door opens where the agent's row equals the door's row: neither row alone is dependent on
+  # the door's next state, so the first-level test misses both; the order-1 interaction search
+  # finds them (README, "Discovery"). Screening stays off: it would remove such pairs' partners.
+  interactions: true
