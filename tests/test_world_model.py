@@ -228,7 +228,7 @@ def test_tied_nodes_share_parameters_and_mirror_predictions():
     model = CausalWorldModel(layout, env.true_graph.clone(), hidden_size=16)
     plain = CausalWorldModel(untied, CausalGraph(untied, env.true_graph.adjacency.clone()), hidden_size=16)
     assert model.weight_ih.shape[0] == 6 and plain.weight_ih.shape[0] == 8
-    assert model.cat_embedding.shape[0] == plain.cat_embedding.shape[0] - 10  # door1_y (6) + door1_state (4)
+    assert model.cat_embedding.shape[0] == plain.cat_embedding.shape[0] - (env.size + 1) - 4  # door1_y, door1_state
     rng = np.random.default_rng(0)
     codes = []
     for ep in range(64):
