@@ -26,3 +26,7 @@ discovery:
   # the door's next state, so the first-level test misses both; the order-1 interaction search
   # finds them (README, "Discovery"). Screening stays off: it would remove such pairs' partners.
   interactions: true
+  # Until the door has opened 20 times in the window, keep all of its parents (README, "Rare
+  # events"): the model can then learn the first openings, and the planner goes back for more.
+  # Seed 1 of Unlock-I: 5.0 % without, 46.5 % with (seed 0 of Unlock-C: 0.5 % -> 70.5 %).
+  min_informative: 20
