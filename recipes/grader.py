@@ -128,6 +128,9 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError(f"discovery.test={cfg.discovery.test!r} is not one of ('conditional', 'marginal').")
     if cfg.discovery.get("conditioning", "target") not in CONDITIONING:
         raise ValueError(f"discovery.conditioning={cfg.discovery.conditioning!r} is not one of {CONDITIONING}.")
+    for flag in ("screening", "interactions"):
+        if not isinstance(cfg.discovery.get(flag, False), bool):
+            raise ValueError(f"discovery.{flag} must be true or false, got {cfg.discovery.get(flag)!r}.")
     if not 0.0 < cfg.discovery.eta < 1.0:
         raise ValueError(f"discovery.eta must lie in (0, 1), got {cfg.discovery.eta}.")
     if cfg.env.get("setting") is not None and cfg.env.setting not in ("I", "S", "C"):

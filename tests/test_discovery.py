@@ -273,3 +273,17 @@ def test_interactions_recover_unlock_doors_parents():
     metrics = found.metrics(env.true_graph)
     assert plain["recall"] < 0.8 and metrics["recall"] > 0.9 and metrics["precision"] >= 0.95
     assert {("agent_y", "door0_state"), ("door0_y", "door0_state")} <= set(found.edges())
+
+
+def test_discovery_hook_passes_the_interaction_search_on():
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    from torchrl_grader import CausalDiscoveryHook
+
+    data, layout, true = _equality_data()
+    rb = ReplayBuffer(storage=LazyTensorStorage(len(data)))
+    rb.extend(data)
+    for flag in (False, True):
+        graph = CausalGraph.full(layout)
+        CausalDiscoveryHook(rb, graph, window=len(data), interactions=flag).run_discovery()
+        assert (("row", "door") in graph.edges()) is flag

@@ -64,6 +64,7 @@ def test_unknown_config_key_is_rejected():
     ("discovery.test=fisher", "discovery.test='fisher' is not one of"),
     ("discovery.eta=1.5", r"discovery.eta must lie in \(0, 1\)"),
     ("discovery.conditioning=granger", "discovery.conditioning='granger' is not one of"),
+    ("discovery.interactions=maybe", "discovery.interactions must be true or false"),
     ("eval.final_episodes=0", "eval.final_episodes must be a positive integer"),
     ("planner.num_candidates=-3", "planner.num_candidates must be a positive integer"),
     ("planner.epsilon=2", r"planner.epsilon must lie in \[0, 1\]"),
@@ -104,6 +105,12 @@ def test_tiny_runs_on_stack_and_unlock(tmp_path, experiment, setting):
     assert 0.0 <= summary["success_rate"] <= 1.0 and summary["env_steps"] >= 8
     assert json.loads((tmp_path / "true_graph.json").read_text())  # the env's derived graph
     assert (tmp_path / "graph.png").stat().st_size > 0
+
+
+def test_interaction_search_is_off_by_default_and_on_in_the_unlock_preset():
+    assert config([]).discovery.interactions is False
+    assert config(["+experiment=unlock"]).discovery.interactions is True
+    assert config(["+experiment=unlock"]).discovery.min_informative == 20
 
 
 def test_conditioning_key_defaults_to_target_and_opts_in():
