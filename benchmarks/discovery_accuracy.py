@@ -27,20 +27,16 @@ import grader_envs
 from torchrl_grader import discover
 
 
-def collect(env, transitions: int, policy: str, rng: np.random.Generator):
+def rollouts(env, transitions: int, n_act: int, choose, rng: np.random.Generator):
+    """``transitions`` transitions of episodes where ``choose(env, rng)`` picks each action."""
     obs_l, act_l, nxt_l = [], [], []
-    n_act = env.action_space.n
     seed = int(rng.integers(1 << 30))
     ep = 0
     while len(obs_l) < transitions:
         obs, _ = env.reset(seed=seed + ep)
         ep += 1
         for _ in range(env.max_steps):
-            if policy == "goal" and rng.random() < 0.6:
-                wrong = np.flatnonzero(env._state != env._goal)
-                a = int(wrong[0]) * env.num_colors + int(env._goal[wrong[0]]) if len(wrong) else int(rng.integers(n_act))
-            else:
-                a = int(rng.integers(n_act))
+            a = choose(env, rng)
             nxt, _, term, trunc, _ = env.step(a)
             obs_l.append(obs["observation"]); act_l.append(np.eye(n_act, dtype=np.float32)[a]); nxt_l.append(nxt["observation"])
             obs = nxt
@@ -50,22 +46,24 @@ def collect(env, transitions: int, policy: str, rng: np.random.Generator):
     return TensorDict({"observation": t(obs_l), "action": t(act_l), ("next", "observation"): t(nxt_l)}, [transitions])
 
 
+def collect(env, transitions: int, policy: str, rng: np.random.Generator):
+    n_act = env.action_space.n
+
+    def choose(env, rng):
+        if policy == "goal" and rng.random() < 0.6:
+            wrong = np.flatnonzero(env._state != env._goal)
+            if len(wrong):
+                return int(wrong[0]) * env.num_colors + int(env._goal[wrong[0]])
+        return int(rng.integers(n_act))
+
+    return rollouts(env, transitions, n_act, choose, rng)
+
+
 def collect_unlock(env, transitions: int, policy: str, rng: np.random.Generator):
-    obs_l, act_l, nxt_l = [], [], []
-    seed = int(rng.integers(1 << 30))
-    ep = 0
-    while len(obs_l) < transitions:
-        obs, _ = env.reset(seed=seed + ep)
-        ep += 1
-        for _ in range(env.max_steps):
-            a = env.expert_action() if (policy == "expert" and rng.random() < 0.5) else int(rng.integers(6))
-            nxt, _, term, trunc, _ = env.step(a)
-            obs_l.append(obs["observation"]); act_l.append(np.eye(6, dtype=np.float32)[a]); nxt_l.append(nxt["observation"])
-            obs = nxt
-            if term or trunc:
-                break
-    t = lambda x: torch.from_numpy(np.stack(x[:transitions]))
-    return TensorDict({"observation": t(obs_l), "action": t(act_l), ("next", "observation"): t(nxt_l)}, [transitions])
+    def choose(env, rng):
+        return env.expert_action() if (policy == "expert" and rng.random() < 0.5) else int(rng.integers(6))
+
+    return rollouts(env, transitions, 6, choose, rng)
 
 
 def main():
@@ -83,38 +81,25 @@ def main():
     if args.env == "unlock":
         print(f"Unlock, size {args.size}, {args.transitions} transitions (training split), eta={args.eta}, "
               f"mean SHD (FP/FN) over {args.seeds} seeds")
-        print(f"{'setting':10s} {'policy':7s} {'true edges':>10s} " + " ".join(f"{t:>18s}" for t in tests))
-        for setting in ("I", "S", "C"):
-            env = grader_envs.UnlockEnv(setting=setting, split="train", size=args.size)
-            for policy in ("random", "expert"):
-                res = {t: [] for t in tests}
-                for seed in range(args.seeds):
-                    data = collect_unlock(env, args.transitions, policy, np.random.default_rng(seed))
-                    for test in res:
-                        m = discover(data, env.node_layout, eta=args.eta, **tests[test]).metrics(env.true_graph)
-                        res[test].append((m["shd"], m["fp"], m["fn"]))
-                cells = [f"{a[0]:6.1f} ({a[1]:.1f}/{a[2]:.1f})" for a in
-                         (np.array(res[t], dtype=float).mean(0) for t in tests)]
-                print(f"{setting:10s} {policy:7s} {env.true_graph.num_edges:10d} " + " ".join(f"{c:>18s}" for c in cells),
-                      flush=True)
-        return
-    print(f"Chemistry, {args.objects} objects, {args.transitions} transitions, eta={args.eta}, mean SHD (FP/FN) over {args.seeds} seeds")
-    print(f"{'graph':10s} {'policy':7s} {'true edges':>10s} " + " ".join(f"{t:>16s}" for t in tests))
-    for graph in ("chain", "collider", "jungle", "full"):
-        env = grader_envs.ChemistryEnv(num_objects=args.objects, graph=graph)
-        for policy in ("random", "goal"):
-            res = {t: [] for t in tests}
-            for seed in range(args.seeds):
-                data = collect(env, args.transitions, policy, np.random.default_rng(seed))
-                for test in res:
-                    m = discover(data, env.node_layout, eta=args.eta, **tests[test]).metrics(env.true_graph)
-                    res[test].append((m["shd"], m["fp"], m["fn"]))
-            cells = []
-            for test in tests:
-                a = np.array(res[test], dtype=float).mean(0)
-                cells.append(f"{a[0]:6.1f} ({a[1]:.1f}/{a[2]:.1f})")
-            print(f"{graph:10s} {policy:7s} {env.true_graph.num_edges:10d} " + " ".join(f"{c:>16s}" for c in cells),
-                  flush=True)
+        cases = [(s, grader_envs.UnlockEnv(setting=s, split="train", size=args.size), p, collect_unlock)
+                 for s in ("I", "S", "C") for p in ("random", "expert")]
+        first = "setting"
+    else:
+        print(f"Chemistry, {args.objects} objects, {args.transitions} transitions, eta={args.eta}, mean SHD (FP/FN) "
+              f"over {args.seeds} seeds")
+        cases = [(g, grader_envs.ChemistryEnv(num_objects=args.objects, graph=g), p, collect)
+                 for g in ("chain", "collider", "jungle", "full") for p in ("random", "goal")]
+        first = "graph"
+    print(f"{first:10s} {'policy':7s} {'true edges':>10s} " + " ".join(f"{t:>18s}" for t in tests))
+    for name, env, policy, collector in cases:
+        res = {t: [] for t in tests}
+        for seed in range(args.seeds):
+            data = collector(env, args.transitions, policy, np.random.default_rng(seed))
+            for test in res:
+                m = discover(data, env.node_layout, eta=args.eta, **tests[test]).metrics(env.true_graph)
+                res[test].append((m["shd"], m["fp"], m["fn"]))
+        cells = [f"{a[0]:6.1f} ({a[1]:.1f}/{a[2]:.1f})" for a in (np.array(res[t], dtype=float).mean(0) for t in tests)]
+        print(f"{name:10s} {policy:7s} {env.true_graph.num_edges:10d} " + " ".join(f"{c:>18s}" for c in cells), flush=True)
 
 
 if __name__ == "__main__":

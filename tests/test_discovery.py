@@ -252,22 +252,11 @@ def test_interactions_recover_unlock_doors_parents():
     """Unlock-I training data (half expert, half uniform actions): the door's row and the agent's
     row act only together; the interaction search recovers them (recall from about 0.7 to above
     0.9 at unchanged precision)."""
+    from env_data import unlock_transitions
     from grader_envs import UnlockEnv
 
     env = UnlockEnv(setting="I", split="train", size=4)
-    rng = np.random.default_rng(0)
-    obs, act, nxt = [], [], []
-    for ep in range(200):
-        o, _ = env.reset(seed=ep)
-        for _ in range(15):
-            a = env.expert_action() if rng.random() < 0.5 else int(rng.integers(6))
-            o2, _, term, trunc, _ = env.step(a)
-            obs.append(o["observation"]), act.append(np.eye(6)[a]), nxt.append(o2["observation"])
-            o = o2
-            if term or trunc:
-                break
-    data = TensorDict({"observation": torch.as_tensor(np.array(obs)), "action": torch.as_tensor(np.array(act)).float(),
-                       ("next", "observation"): torch.as_tensor(np.array(nxt))}, [len(obs)])
+    data = unlock_transitions(env, 200)
     plain = discover(data, env.node_layout).metrics(env.true_graph)
     found = discover(data, env.node_layout, interactions=True)
     metrics = found.metrics(env.true_graph)

@@ -180,25 +180,11 @@ def test_bad_action():
 
 
 def test_discovery_on_one_door_data_gives_the_second_door_the_first_ones_parents():
-    import torch
-    from tensordict import TensorDict
-
+    from env_data import unlock_transitions
     from torchrl_grader import discover
 
     env = UnlockEnv(setting="C", split="train")
-    rng = np.random.default_rng(0)
-    obs, act, nxt = [], [], []
-    for ep in range(300):
-        o, _ = env.reset(seed=ep)
-        for _ in range(15):
-            a = env.expert_action() if rng.random() < 0.5 else int(rng.integers(6))
-            o2, _, term, trunc, _ = env.step(a)
-            obs.append(o["observation"]), act.append(np.eye(6)[a]), nxt.append(o2["observation"])
-            o = o2
-            if term or trunc:
-                break
-    data = TensorDict({"observation": torch.as_tensor(np.array(obs)), "action": torch.as_tensor(np.array(act)).float(),
-                       ("next", "observation"): torch.as_tensor(np.array(nxt))}, [len(obs)])
+    data = unlock_transitions(env, 300)
     graph = discover(data, env.node_layout)
     edges = set(graph.edges())
     door0 = {s for s, t in edges if t == "door0_state"}

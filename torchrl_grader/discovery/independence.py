@@ -210,6 +210,34 @@ def _conditional_pvalues(observation, action, next_observation, layout, statisti
     return _pvalue(out_stat, out_dof)
 
 
+def _state_codes(observation, action, next_observation, layout):
+    """Current and next state codes ``[n, M]``, the joint action code ``[n]`` and its cardinality,
+    and the widest state node's size (the shared table width)."""
+    cur = _codes(observation, layout.state)
+    nxt = _codes(next_observation, layout.state)
+    joint = torch.zeros(cur.shape[0], dtype=torch.long)
+    if layout.num_action:
+        act = _codes(action, layout.action)
+        for k, node in enumerate(layout.action):
+            joint = joint * node.size + act[:, k]
+    kt = max(node.size for node in layout.state)
+    return cur, nxt, joint, int(joint.max()) + 1 if joint.numel() else 1, kt
+
+
+def _order1_table(cur, nxt, joint, a_card, kt, triples, m, statistic, max_pairs):
+    """p-values ``[u, w, v]`` of ``u_t`` vs ``v_{t+1}`` given ``(v_t, a_t, w_t)`` for the bool
+    ``triples`` ``[M, M, M]`` (1.0 elsewhere), in chunks of ``max_pairs`` stratified tests."""
+    u_idx, w_idx, v_idx = torch.nonzero(triples, as_tuple=True)
+    table = torch.ones(m, m, m, dtype=torch.float64)
+    for start in range(0, u_idx.numel(), max_pairs):
+        sl = slice(start, start + max_pairs)
+        u, w, v = u_idx[sl], w_idx[sl], v_idx[sl]
+        z = (cur[:, v] * a_card + joint[:, None]) * kt + cur[:, w]
+        stat, dof = _stratified(cur[:, u], nxt[:, v], z, kt, kt, statistic, False)
+        table[u, w, v] = _pvalue(stat, dof)
+    return table
+
+
 def screen_state_parents(observation, action, next_observation, layout, keep: torch.Tensor, *, eta: float,
                          statistic: str = "pearson", max_pairs: int = 4096) -> torch.Tensor:
     """Order-1 screening of state parents (the PC algorithm's second level), vectorised.
@@ -229,34 +257,16 @@ def screen_state_parents(observation, action, next_observation, layout, keep: to
         the screened adjacency (a new tensor); action edges and self edges are unchanged.
     """
     m = layout.num_state
-    cur = _codes(observation, layout.state)
-    nxt = _codes(next_observation, layout.state)
-    n = cur.shape[0]
-    kt = max(node.size for node in layout.state)
-    joint = torch.zeros(n, dtype=torch.long)
-    if layout.num_action:
-        act = _codes(action, layout.action)
-        for k, node in enumerate(layout.action):
-            joint = joint * node.size + act[:, k]
     state = keep[:m].clone()
     state.fill_diagonal_(False)
     # Triples (u, v, w): u and w distinct kept state parents of v, neither of them v.
     both = state[:, None, :] & state[None, :, :]  # [u, w, v]
     both &= ~torch.eye(m, dtype=torch.bool)[:, :, None]
-    u_idx, w_idx, v_idx = torch.nonzero(both, as_tuple=True)
     out = keep.clone()
-    if u_idx.numel() == 0:
+    if not both.any():
         return out
-    a_card = int(joint.max()) + 1
-    pvals = torch.empty(u_idx.numel(), dtype=torch.float64)
-    for start in range(0, u_idx.numel(), max_pairs):
-        sl = slice(start, start + max_pairs)
-        u, w, v = u_idx[sl], w_idx[sl], v_idx[sl]
-        z = (cur[:, v] * a_card + joint[:, None]) * kt + cur[:, w]
-        stat, dof = _stratified(cur[:, u], nxt[:, v], z, kt, kt, statistic, False)
-        pvals[sl] = _pvalue(stat, dof)
-    table = torch.ones(m, m, m, dtype=torch.float64)  # [u, w, v]: p of u given w
-    table[u_idx, w_idx, v_idx] = pvals
+    cur, nxt, joint, a_card, kt = _state_codes(observation, action, next_observation, layout)
+    table = _order1_table(cur, nxt, joint, a_card, kt, both, m, statistic, max_pairs)  # [u, w, v]: p of u given w
     screened = (table >= eta) & (table.transpose(0, 1) < eta) & both  # w screens u off, not vice versa
     remove = screened.any(1)  # [u, v]
     out[:m] &= ~remove
@@ -274,16 +284,8 @@ def informative_counts(observation, action, next_observation, layout) -> torch.T
     no test can attribute yet.
     """
     m, na = layout.num_state, layout.num_action
-    cur = _codes(observation, layout.state)
-    nxt = _codes(next_observation, layout.state)
+    cur, nxt, joint, a_card, kt = _state_codes(observation, action, next_observation, layout)
     n = cur.shape[0]
-    kt = max(node.size for node in layout.state)
-    joint = torch.zeros(n, dtype=torch.long)
-    if na:
-        act = _codes(action, layout.action)
-        for k, node in enumerate(layout.action):
-            joint = joint * node.size + act[:, k]
-    a_card = int(joint.max()) + 1
 
     def events(z: torch.Tensor) -> torch.Tensor:
         """[M] samples off their stratum's mode, strata ``z`` ``[n, M]``."""
@@ -332,33 +334,15 @@ def interaction_parents(observation, action, next_observation, layout, keep: tor
     corrected = torch.ones(m, m, dtype=torch.float64)
     if m < 3:
         return out, corrected
-    cur = _codes(observation, layout.state)
-    nxt = _codes(next_observation, layout.state)
-    n = cur.shape[0]
-    kt = max(node.size for node in layout.state)
-    joint = torch.zeros(n, dtype=torch.long)
-    if layout.num_action:
-        act = _codes(action, layout.action)
-        for k, node in enumerate(layout.action):
-            joint = joint * node.size + act[:, k]
-    a_card = int(joint.max()) + 1
     # Triples (u, w, v): u -> v missing, w any third state node.
     missing = ~keep[:m].clone()
     missing.fill_diagonal_(False)
     eye = torch.eye(m, dtype=torch.bool)
     triples = missing[:, None, :] & ~eye[:, :, None] & ~eye[None, :, :]  # [u, w, v]
-    u_idx, w_idx, v_idx = torch.nonzero(triples, as_tuple=True)
-    if u_idx.numel() == 0:
+    if not triples.any():
         return out, corrected
-    pvals = torch.empty(u_idx.numel(), dtype=torch.float64)
-    for start in range(0, u_idx.numel(), max_pairs):
-        sl = slice(start, start + max_pairs)
-        u, w, v = u_idx[sl], w_idx[sl], v_idx[sl]
-        z = (cur[:, v] * a_card + joint[:, None]) * kt + cur[:, w]
-        stat, dof = _stratified(cur[:, u], nxt[:, v], z, kt, kt, statistic, False)
-        pvals[sl] = _pvalue(stat, dof)
-    table = torch.ones(m, m, m, dtype=torch.float64)
-    table[u_idx, w_idx, v_idx] = pvals
+    cur, nxt, joint, a_card, kt = _state_codes(observation, action, next_observation, layout)
+    table = _order1_table(cur, nxt, joint, a_card, kt, triples, m, statistic, max_pairs)
     best = (table.amin(1) * (m - 2)).clamp_max(1.0)  # [u, v]
     corrected[missing] = best[missing]
     out[:m] |= missing & (best < eta)
