@@ -177,16 +177,20 @@ def test_min_informative_keeps_the_causes_of_a_rare_event():
     x = torch.randint(k, (n,), generator=g)
     opens = (key == 2) & (a == 1) & (torch.arange(n) % 200 == 0)  # 3 of the 2000 rows
     oh = lambda c, size=k: torch.nn.functional.one_hot(c, size).float()
-    layout = NodeLayout([Node("key", k), Node("door", 2), Node("x", k)], [Node("a", 2)])
+    # "slot": a node that never changes in the data (Unlock-C's absent second door in training)
+    layout = NodeLayout([Node("key", k), Node("door", 2), Node("x", k), Node("slot", k)], [Node("a", 2)])
+    slot = torch.full((n,), k - 1)
     data = TensorDict({
-        "observation": torch.cat([oh(key), oh(door, 2), oh(x)], -1), "action": oh(a, 2),
-        ("next", "observation"): torch.cat([oh(key), oh(opens.long(), 2), oh((x + a) % k)], -1),
+        "observation": torch.cat([oh(key), oh(door, 2), oh(x), oh(slot)], -1), "action": oh(a, 2),
+        ("next", "observation"): torch.cat([oh(key), oh(opens.long(), 2), oh((x + a) % k), oh(slot)], -1),
     }, [n])
     assert 0 < int(opens.sum()) <= 5
     plain = set(discover(data, layout).edges())
     kept = set(discover(data, layout, min_informative=50).edges())
     assert ("key", "door") not in plain and ("key", "door") in kept and ("a", "door") in kept
     assert {e for e in kept if e[1] != "door"} == {e for e in plain if e[1] != "door"}
+    # a constant source is no candidate cause: no evidence, and a model would only extrapolate on it
+    assert ("slot", "door") not in kept and ("x", "door") in kept
     with pytest.raises(ValueError, match="min_informative"):
         discover(data, layout, min_informative=-1)
 

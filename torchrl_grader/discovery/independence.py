@@ -281,7 +281,9 @@ def informative_counts(observation, action, next_observation, layout) -> torch.T
     target differs from the stratum's most common one are the *events* that a source could
     explain; this counts them over the strata. 0: the target never does anything its stratum does
     not already fix (nothing to explain). A handful: a rare event (a door that opened twice) that
-    no test can attribute yet.
+    no test can attribute yet. A source that takes a single value in the data explains nothing:
+    its row is 0 (Unlock-C trains with the second door slot always *absent*; an edge from it, kept
+    for lack of evidence, would feed a model values at test that it never saw in training).
     """
     m, na = layout.num_state, layout.num_action
     cur, nxt, joint, a_card, kt = _state_codes(observation, action, next_observation, layout)
@@ -299,7 +301,11 @@ def informative_counts(observation, action, next_observation, layout) -> torch.T
     diag = torch.arange(m)
     out[diag, diag] = events(joint[:, None].expand(n, m))  # v -> v given a
     out[m:] = events(cur)[None, :]  # a -> v given v
-    return out
+    varies = (cur != cur[:1]).any(0)
+    if na:
+        act = _codes(action, layout.action)
+        varies = torch.cat([varies, (act != act[:1]).any(0)])
+    return out * varies[:, None]
 
 
 def interaction_parents(observation, action, next_observation, layout, keep: torch.Tensor, *, eta: float,
