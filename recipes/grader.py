@@ -54,6 +54,7 @@ from torchrl_grader import (
 )
 from torchrl_grader.discovery import CONDITIONING
 from torchrl_grader.envs import RoundRobinEnv
+from torchrl_grader.envs.model_based import REWARD_TYPES
 from torchrl_grader.modules import BeamSearchPlanner, CategoricalCEMPlanner, EpsilonGreedyPlanner
 from torchrl_grader.modules.baselines import (
     EnsembleWorldModel,
@@ -118,8 +119,8 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError(f"model.kind={cfg.model.kind!r} is not one of {MODEL_KINDS}.")
     if cfg.planner.kind not in PLANNERS:
         raise ValueError(f"planner.kind={cfg.planner.kind!r} is not one of {PLANNERS}.")
-    if cfg.planner.reward not in ("dense", "sparse"):
-        raise ValueError(f"planner.reward={cfg.planner.reward!r} is not one of ('dense', 'sparse').")
+    if cfg.planner.reward not in REWARD_TYPES:
+        raise ValueError(f"planner.reward={cfg.planner.reward!r} is not one of {REWARD_TYPES}.")
     if cfg.train_episodes < 1:
         raise ValueError(f"train_episodes must be >= 1, got {cfg.train_episodes}.")
     if cfg.device != "cpu" and not torch.cuda.is_available() and not str(cfg.device).startswith("cpu"):
