@@ -138,11 +138,12 @@ def test_model_env_goal_reward_and_done():
     assert r.item() == 1.0 and d.item()
 
 
-def test_model_env_probability_reward_is_the_models_goal_probability():
+def test_model_env_expected_rewards_are_expectations_under_the_model():
     layout = NodeLayout([Node("a", 3), Node("b", 2), Node("c", 2)], [Node("u", 2)])
     torch.manual_seed(0)
     wm = CausalWorldModel(layout, CausalGraph.full(layout), hidden_size=4)
-    menv = CausalModelEnv(wm, goal_nodes=["a", "c"], reward_type="probability")
+    menv = CausalModelEnv(wm, goal_nodes=["a", "c"], reward_type="expected_sparse")
+    edense = CausalModelEnv(wm, goal_nodes=["a", "c"], reward_type="expected_dense")
     dense = CausalModelEnv(wm, goal_nodes=["a", "c"])
     obs = torch.eye(3)[torch.randint(3, (6,))]
     obs = torch.cat([obs, torch.eye(2)[torch.randint(2, (6,))], torch.eye(2)[torch.randint(2, (6,))]], -1)
@@ -152,16 +153,19 @@ def test_model_env_probability_reward_is_the_models_goal_probability():
     with torch.no_grad():
         out = menv.step(menv.reset(td.clone()).set("action", action))["next"]
         ref = dense.step(dense.reset(td.clone()).set("action", action))["next"]
+        mean = edense.step(edense.reset(td.clone()).set("action", action))["next", "reward"]
         logits = wm.forward_params(obs, action)
-    want = (logits[:, 0, :3].softmax(-1) * desired[:, :3]).sum(-1) * (logits[:, 2, :2].softmax(-1) * desired[:, 3:]).sum(-1)
-    torch.testing.assert_close(out["reward"].squeeze(-1), want)
+    pa = (logits[:, 0, :3].softmax(-1) * desired[:, :3]).sum(-1)
+    pc = (logits[:, 2, :2].softmax(-1) * desired[:, 3:]).sum(-1)
+    torch.testing.assert_close(out["reward"].squeeze(-1), pa * pc)
+    torch.testing.assert_close(mean.squeeze(-1), (pa + pc) / 2 - 1)
     assert ((out["reward"] > 0) & (out["reward"] < 1)).all()
     # the imagined state and done are the most likely ones, as with the other reward types
     torch.testing.assert_close(out["observation"], ref["observation"])
     assert torch.equal(out["done"], ref["done"])
     cont = NodeLayout([Node("x", 1, kind="continuous")], [Node("u", 2)])
     with pytest.raises(ValueError, match="categorical goal nodes; \\['x'\\] are continuous"):
-        CausalModelEnv(CausalWorldModel(cont, CausalGraph.full(cont), hidden_size=4), reward_type="probability")
+        CausalModelEnv(CausalWorldModel(cont, CausalGraph.full(cont), hidden_size=4), reward_type="expected_dense")
 
 
 def test_model_env_errors():

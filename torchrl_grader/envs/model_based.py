@@ -13,7 +13,7 @@ from ..modules.base import NodeWorldModelBase
 
 __all__ = ["CausalModelEnv", "goal_match"]
 
-REWARD_TYPES = ("dense", "sparse", "probability")
+REWARD_TYPES = ("dense", "sparse", "expected_dense", "expected_sparse")
 
 
 def goal_match(achieved: torch.Tensor, desired: torch.Tensor, layout_nodes, tolerance: float = 0.05) -> torch.Tensor:
@@ -56,15 +56,16 @@ class CausalModelEnv(ModelBasedEnvBase):
     * ``reward_type="dense"`` (default): reward = ``-(share of goal nodes not matched)``, so a
       planner is guided towards the goal, and 0 once it is reached;
     * ``reward_type="sparse"``: reward = 1 when every goal node matches, else 0 (the real env's);
-    * ``reward_type="probability"``: reward = the model's probability that every goal node takes
-      its desired value at this step (the product over goal nodes of the predicted categorical
-      probabilities), i.e. the expected sparse reward under the model's factorised prediction.
-      The imagined state still follows the most likely values. Unlike the other two, it is not
-      flat while the most likely prediction never reaches the goal: a model that has seen a rare
-      goal event a few times already gives it a higher probability in the right context, so a
-      planner is drawn there, and the data it collects makes the event learnable (Unlock, where
-      the door opens only with the key, next to the door, in its row: README, "Unlock"). Goal
-      nodes must be categorical.
+    * ``reward_type="expected_dense"`` / ``"expected_sparse"``: the expectation of the dense /
+      sparse reward under the model's factorised categorical prediction of the next state:
+      ``mean_j p_j - 1`` / ``prod_j p_j``, with ``p_j`` the predicted probability that goal node
+      ``j`` takes its desired value. The imagined state still follows the most likely values.
+      Unlike ``dense`` and ``sparse``, they are not flat while the most likely prediction never
+      reaches the goal: a model that has seen a rare goal event a few times already gives it a
+      higher probability in the right context, so a planner is drawn there, and the data it
+      collects make the event learnable (Unlock, where a door opens only with the key, next to
+      the door, in its row). ``expected_dense`` also credits each goal node on its own (one of two
+      doors open), which ``expected_sparse`` does not. Goal nodes must be categorical.
 
     ``done`` / ``terminated`` are set when every goal node matches (most likely values).
 
@@ -77,7 +78,7 @@ class CausalModelEnv(ModelBasedEnvBase):
             layout: ``OneHot`` / ``MultiOneHot`` / ``Unbounded``).
         goal_nodes (sequence of str, optional): names of the state nodes forming the goal, in the
             goal vector's order. Default: every state node (goal = full state).
-        reward_type (str): ``"dense"``, ``"sparse"`` or ``"probability"``.
+        reward_type (str): ``"dense"``, ``"sparse"``, ``"expected_dense"`` or ``"expected_sparse"``.
         goal_tolerance (float): per-coordinate tolerance for continuous goal nodes.
         device (torch.device, optional): device of the env.
 
@@ -125,10 +126,10 @@ class CausalModelEnv(ModelBasedEnvBase):
             raise ValueError(f"goal_nodes {unknown} are not state nodes of the layout ({names}).")
         self.goal_nodes = goal_nodes
         self._goal_node_objs = [layout.state[names.index(g)] for g in goal_nodes]
-        if reward_type == "probability":
+        if reward_type.startswith("expected"):
             continuous = [g.name for g in self._goal_node_objs if not g.is_categorical]
             if continuous:
-                raise ValueError(f"reward_type='probability' needs categorical goal nodes; {continuous} are continuous.")
+                raise ValueError(f"reward_type={reward_type!r} needs categorical goal nodes; {continuous} are continuous.")
         self._goal_index = [names.index(g) for g in goal_nodes]
         slices = layout.state_slices()
         goal_cols = torch.cat([torch.arange(slices[names.index(g)].start, slices[names.index(g)].stop) for g in goal_nodes])
@@ -158,19 +159,20 @@ class CausalModelEnv(ModelBasedEnvBase):
         done = match.all(-1, keepdim=True)
         if self.reward_type == "dense":
             reward = match.float().mean(-1, keepdim=True) - 1.0
-        else:  # sparse; "probability" replaces it in _step
+        else:  # sparse; the expected rewards replace it in _step
             reward = done.float()
         return reward, done
 
-    def goal_probability(self, params: torch.Tensor, desired: torch.Tensor) -> torch.Tensor:
-        """``[*batch, 1]`` probability, under prediction parameters ``params`` ``[*batch, M, O]``
-        (the world model's ``forward_params``), that every goal node takes its desired value."""
-        logp, start = 0.0, 0
+    def goal_probabilities(self, params: torch.Tensor, desired: torch.Tensor) -> torch.Tensor:
+        """``[*batch, n_goal_nodes]`` probability, under prediction parameters ``params``
+        ``[*batch, M, O]`` (the world model's ``forward_params``), that each goal node takes its
+        desired value."""
+        out, start = [], 0
         for j, nd in zip(self._goal_index, self._goal_node_objs):
             want = desired[..., start:start + nd.size].argmax(-1, keepdim=True)
             start += nd.size
-            logp = logp + params[..., j, : nd.size].log_softmax(-1).gather(-1, want)
-        return logp.exp()
+            out.append(params[..., j, : nd.size].softmax(-1).gather(-1, want))
+        return torch.cat(out, -1)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         if tensordict is not None and "_reset" in tensordict.keys() and "observation" not in tensordict.keys():
@@ -203,15 +205,17 @@ class CausalModelEnv(ModelBasedEnvBase):
         obs = tensordict.get("observation")
         action = tensordict.get("action")
         desired = tensordict.get("desired_goal")
-        if self.reward_type == "probability":
+        expected = self.reward_type.startswith("expected")
+        if expected:
             params = self.world_model.forward_params(obs, action)
             next_obs = self.world_model.params_to_observation(params)
         else:
             next_obs = self.world_model.predict(obs, action)
         achieved = self.achieved_goal(next_obs)
         reward, done = self._outcome(achieved, desired)
-        if self.reward_type == "probability":
-            reward = self.goal_probability(params, desired).to(reward.dtype)
+        if expected:
+            p = self.goal_probabilities(params, desired).to(reward.dtype)
+            reward = p.mean(-1, keepdim=True) - 1.0 if self.reward_type == "expected_dense" else p.prod(-1, keepdim=True)
         return TensorDict(
             {
                 "observation": next_obs,

@@ -5,4 +5,4 @@ horizon: 5
 num_candidates: 700
 gamma: 0.99
 epsilon: 0.4          # epsilon-greedy exploration while training
-reward: dense         # dense (share of goal nodes matched) | sparse | probability (model's P(goal))
+reward: dense         # dense (share of goal nodes matched) | sparse | expected_dense | expected_sparse (their expectations under the model)
