@@ -62,10 +62,11 @@ class CausalModelEnv(ModelBasedEnvBase):
       ``j`` takes its desired value. The imagined state still follows the most likely values.
       Unlike ``dense`` and ``sparse``, they are not flat while the most likely prediction never
       reaches the goal: a model that has seen a rare goal event a few times already gives it a
-      higher probability in the right context, so a planner is drawn there, and the data it
-      collects make the event learnable (Unlock, where a door opens only with the key, next to
-      the door, in its row). ``expected_dense`` also credits each goal node on its own (one of two
-      doors open), which ``expected_sparse`` does not. Goal nodes must be categorical.
+      higher probability in the right context, which can draw a planner there. ``expected_dense``
+      also credits each goal node on its own (one of two doors open), which ``expected_sparse``
+      does not. Goal nodes must be categorical. Measured on Unlock (README, "Unlock results"),
+      ``expected_sparse`` (and ``expected_dense`` together with an exploration bonus) gave no
+      consistent gain over ``dense``, so no preset uses them.
 
     ``done`` / ``terminated`` are set when every goal node matches (most likely values).
 
