@@ -168,6 +168,33 @@ def test_model_env_expected_rewards_are_expectations_under_the_model():
         CausalModelEnv(CausalWorldModel(cont, CausalGraph.full(cont), hidden_size=4), reward_type="expected_dense")
 
 
+def test_model_env_finished_episodes_are_absorbing_and_cem_runs_past_them():
+    """Every start reaches the goal at step 1 (the goal is the model's own prediction); a rollout that
+    does not stop at done, and TorchRL's CEMPlanner, carry the finished episodes on unchanged."""
+    from torchrl.modules import CEMPlanner
+
+    layout = NodeLayout([Node("a", 3), Node("b", 2)], [Node("u", 1, kind="continuous")])
+    torch.manual_seed(0)
+    wm = CausalWorldModel(layout, CausalGraph.empty(layout), hidden_size=4)  # ignores the action
+    menv = CausalModelEnv(wm, action_spec=Bounded(-1.0, 1.0, shape=(1,)), reward_type="sparse")
+    obs = torch.cat([torch.eye(3)[torch.randint(3, (8,))], torch.eye(2)[torch.randint(2, (8,))]], -1)
+    with torch.no_grad():
+        goal = wm.predict(obs, torch.zeros(8, 1))
+        start = menv.reset(TensorDict({"observation": obs, "desired_goal": goal}, [8]))
+        traj = menv.rollout(4, auto_reset=False, tensordict=start, break_when_any_done=False)
+    assert traj.batch_size == torch.Size([8, 4])
+    assert traj["next", "done"].all()
+    assert torch.equal(traj["next", "reward"][:, 0], torch.ones(8, 1))
+    assert torch.equal(traj["next", "reward"][:, 1:], torch.zeros(8, 3, 1))  # sparse: 0 after done
+    for t in range(1, 4):  # the state is kept
+        torch.testing.assert_close(traj["next", "observation"][:, t], goal)
+    with torch.no_grad():
+        action = CEMPlanner(menv, planning_horizon=3, optim_steps=2, num_candidates=8, top_k=2)(start)["action"]
+    assert action.shape == (8, 1) and (action.abs() <= 1).all()
+    with pytest.raises(RuntimeError, match="no start-state distribution"):
+        menv.reset(TensorDict({"_reset": torch.ones(8, 1, dtype=torch.bool)}, [8]))
+
+
 def test_model_env_errors():
     layout = NodeLayout([Node("a", 2)], [Node("u", 2)])
     wm = CausalWorldModel(layout, CausalGraph.full(layout), hidden_size=4)

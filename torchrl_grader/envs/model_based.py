@@ -70,6 +70,13 @@ class CausalModelEnv(ModelBasedEnvBase):
 
     ``done`` / ``terminated`` are set when every goal node matches (most likely values).
 
+    A finished imagined episode is **absorbing**: the env has no start-state distribution of its
+    own, so it never resets inside a rollout. A step taken from a tensordict whose ``"done"`` is
+    set keeps the observation, gives reward 0 and stays done. Rollouts with
+    ``break_when_any_done=False`` (TorchRL's ``CEMPlanner`` and ``MPPIPlanner`` use them) therefore
+    run the full horizon for every candidate, and the rewards they mask after the first ``done`` are
+    0 anyway. Planners that call :meth:`step` directly (ours) see the same absorbing states.
+
     Args:
         world_model (NodeWorldModelBase): the transition model: GRADER's :class:`CausalWorldModel`
             or any other node world model (the baselines' PETS ensemble, soft-mask and GNN models).
@@ -175,12 +182,18 @@ class CausalModelEnv(ModelBasedEnvBase):
             out.append(params[..., j, : nd.size].softmax(-1).gather(-1, want))
         return torch.cat(out, -1)
 
+    def maybe_reset(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """No-op: finished imagined episodes are absorbing (see the class docstring), so
+        :meth:`~torchrl.envs.EnvBase.step_and_maybe_reset` and rollouts with
+        ``break_when_any_done=False`` carry them on instead of resetting them."""
+        return tensordict
+
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         if tensordict is not None and "_reset" in tensordict.keys() and "observation" not in tensordict.keys():
             raise RuntimeError(
-                "CausalModelEnv cannot auto-reset a finished imagined episode: it has no start-state "
-                "distribution of its own. Roll out with break_when_any_done=True, or step it without resets "
-                "as planners do (rewards after done are masked by RandomShootingPlanner)."
+                "CausalModelEnv cannot reset a finished imagined episode to a new start state: it has no "
+                "start-state distribution of its own. Pass the start states ('observation' and "
+                "'desired_goal') to reset(); inside a rollout, finished episodes are absorbing instead."
             )
         if tensordict is None or "observation" not in tensordict.keys() or "desired_goal" not in tensordict.keys():
             raise ValueError(
@@ -212,11 +225,17 @@ class CausalModelEnv(ModelBasedEnvBase):
             next_obs = self.world_model.params_to_observation(params)
         else:
             next_obs = self.world_model.predict(obs, action)
+        finished = tensordict.get("done", None)
+        if finished is not None:  # absorbing: a finished episode keeps its state
+            next_obs = torch.where(finished, obs, next_obs)
         achieved = self.achieved_goal(next_obs)
         reward, done = self._outcome(achieved, desired)
         if expected:
             p = self.goal_probabilities(params, desired).to(reward.dtype)
             reward = p.mean(-1, keepdim=True) - 1.0 if self.reward_type == "expected_dense" else p.prod(-1, keepdim=True)
+        if finished is not None:  # ... with reward 0, and stays done
+            reward = torch.where(finished, torch.zeros_like(reward), reward)
+            done = done | finished
         return TensorDict(
             {
                 "observation": next_obs,
