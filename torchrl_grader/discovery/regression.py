@@ -362,11 +362,6 @@ def _cross_fitted_pvalues(a, b, y, held, ridge: float) -> torch.Tensor:
         delta = (bh.to(f64) - ah64 @ gamma) @ beta_b
         resid = yh.to(f64) - ah64 @ beta_r
         s[:, idx] = (resid * delta).sum(-1)
-    mean = s.mean(1)
-    sd = s.std(1, correction=1)
-    # A statistic without spread (delta identically 0: nothing to learn from the source) has no
-    # evidence against independence.
-    ok = sd > 1e-12 * (1.0 + mean.abs())
     return _studentised_pvalues(s, n)
 
 
