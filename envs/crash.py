@@ -55,6 +55,10 @@ State (14 nodes, 30 dims)
     collision node ``crash0``, ``crash1`` with 3 values: 0 not hit, 1 hit (stays so), 2 absent
     pedestrian. The velocity is polar (speed, heading) because the bicycle model needs the heading
     and a Cartesian velocity loses it when an object stands still: this keeps the state Markov.
+    Headings are wrapped to within pi of each object's driving direction (``(-pi, pi]`` for the
+    ego, Car 1 and the pedestrians, ``(0, 2 pi]`` for Cars 2 and 3, which drive towards ``-x``),
+    so the cars never jump by 2 pi when they steer around their direction. A pedestrian that
+    turns round (0.4 % of its random-action steps) still crosses the wrap.
     The paper's state has 22 dims (5 objects x 4 + a 2-valued collision flag); the second
     pedestrian slot (4 dims) and its collision node, and the *absent* value, are what setting ``C``
     needs, and the layout is the same in every setting (as Unlock's second door slot). An absent
@@ -145,6 +149,10 @@ class _Object(Vehicle):
     MIN_SPEED = 0.0
     ACCEL, STEER = 4.0, np.pi / 6
     Y_RANGE = (-np.inf, np.inf)
+    # The heading is kept within pi of the object's driving direction, so that an object that
+    # steers a little never jumps by 2 pi in the state (a far car heading pi, wrapped to
+    # (-pi, pi], did so in 10 % of its random-action steps).
+    HEADING_CENTRE = 0.0
     color = None
 
     def on_state_update(self) -> None:
@@ -176,6 +184,7 @@ class _NearCar(_Car):
 
 class _FarCar(_Car):
     Y_RANGE = (-11.0, -5.0)
+    HEADING_CENTRE = np.pi  # drives towards -x
 
 
 def _segment_hits_rectangle(p0, p1, obj: Vehicle) -> bool:
@@ -355,7 +364,7 @@ class CrashEnv(gym.Env):
             obj.act({"acceleration": a, "steering": float(np.clip(steer, -obj.STEER, obj.STEER))})
             obj.step(DT)
             obj.speed = float(np.clip(obj.speed, obj.MIN_SPEED, obj.MAX_SPEED))
-            obj.heading = _wrap(obj.heading)
+            obj.heading = _wrap(obj.heading - obj.HEADING_CENTRE) + obj.HEADING_CENTRE
             obj.position[1] = np.clip(obj.position[1], *obj.Y_RANGE)
         for k, ped in enumerate(self.peds):
             if self.crash[k] != NOT_HIT or ego_speed < HIT_MIN_SPEED:
@@ -398,7 +407,7 @@ class CrashEnv(gym.Env):
         car1, car2, car3 = self.cars
         car1.position, car1.heading, car1.speed = np.array([rng.uniform(5, 15), rng.uniform(3.5, 4.5)]), 0.0, float(rng.uniform(0, 5))
         for car, y in ((car2, -6.0), (car3, -10.0)):
-            car.position, car.heading, car.speed = np.array([rng.uniform(0, 80), y]), _wrap(np.pi), float(rng.uniform(2, 8))
+            car.position, car.heading, car.speed = np.array([rng.uniform(0, 80), y]), np.pi, float(rng.uniform(2, 8))
         for obj in self._objects:
             obj.action = {"steering": 0.0, "acceleration": 0.0}
         self.step_count = 0

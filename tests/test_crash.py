@@ -71,6 +71,28 @@ def _parents(graph, target):
     return set(graph.parents(target))
 
 
+def test_car_headings_stay_continuous_around_their_driving_direction():
+    """Cars 2 and 3 drive towards -x (heading pi): wrapped to (-pi, pi], random steering made their
+    heading jump by 2 pi in ~10 % of the steps; wrapped around their direction, never."""
+    env = CrashEnv()
+    rng = np.random.default_rng(0)
+    heading = slice(3, 24, 4)  # ego, ped0, ped1, car1, car2, car3
+    jumps, steps = np.zeros(6), 0
+    for ep in range(20):
+        env.reset(seed=ep)
+        state = env.get_state()
+        assert np.allclose(state[heading][4:], np.pi)
+        for _ in range(30):
+            env._simulate(rng.uniform(-1, 1, 8))
+            nxt = env.get_state()
+            jumps += np.abs(nxt[heading] - state[heading]) > np.pi
+            steps += 1
+            state = nxt
+            assert (state[heading][4:] > 0).all() and (state[heading][4:] <= 2 * np.pi).all()
+            assert (np.abs(state[heading][:4]) <= np.pi).all()
+    assert jumps[[0, 3, 4, 5]].sum() == 0 and steps == 600
+
+
 def test_true_graph_has_the_causal_story():
     g = CrashEnv().true_graph
     assert {"car1_pos", "ped0_pos", "ego_pos", "ego_vel"} <= _parents(g, "ego_vel")  # occlusion -> braking
