@@ -23,6 +23,7 @@ call of ``discover``, then one timed call; FCIT is timed once.
 
     python benchmarks/discovery_continuous.py --transitions 2000 --seeds 3
     python benchmarks/discovery_continuous.py --env crash --transitions 2000 --seeds 2
+    python benchmarks/discovery_continuous.py --env crash --transitions 2000 --seeds 2 --conditioning all --refine
 """
 from __future__ import annotations
 
@@ -132,6 +133,9 @@ def main():
                    help="conditioning sets of both tests (discover's conditioning=): target = (v_t, a_t) style, "
                         "all = every other source")
     p.add_argument("--threads", type=int, default=1, help="torch threads (FCIT runs sequentially)")
+    p.add_argument("--refine", action="store_true",
+                   help="ours with discover(refine=True): kept edges re-tested given the target's other kept "
+                        "parents (timed in full); the first-level SHD is printed beside it")
     args = p.parse_args()
     _import_fcit()
     torch.set_num_threads(args.threads)
@@ -152,18 +156,24 @@ def main():
                          layout, true))
     pairs = (layout.num_state + layout.num_action) * layout.num_state
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {layout!r}; {runs[0][0].numel()} transitions, "
-          f"{pairs} candidate edges, eta={args.eta}, conditioning={args.conditioning}, {len(runs)} data sets")
-    print(f"{'set':>3s} {'true':>5s} {'ours s':>8s} {'fcit s':>8s} {'ratio':>7s} {'SHD ours':>9s} {'SHD fcit':>9s} {'fcit NaN':>8s}")
+          f"{pairs} candidate edges, eta={args.eta}, conditioning={args.conditioning}, refine={args.refine}, "
+          f"{len(runs)} data sets")
+    print(f"{'set':>3s} {'true':>5s} {'ours s':>8s} {'fcit s':>8s} {'ratio':>7s} {'SHD ours':>9s} {'SHD fcit':>9s} {'fcit NaN':>8s}"
+          + (f" {'SHD 1st':>8s}" if args.refine else ""))
     totals = np.zeros(4)
     for k, (data, lay, true) in enumerate(runs):
-        discover(data, lay, eta=args.eta, conditioning=args.conditioning)  # warm-up
+        kw = dict(eta=args.eta, conditioning=args.conditioning, refine=args.refine)
+        discover(data, lay, **kw)  # warm-up
         t = time.perf_counter()
-        ours = discover(data, lay, eta=args.eta, conditioning=args.conditioning)
+        ours = discover(data, lay, **kw)
         t_ours = time.perf_counter() - t
         theirs, t_fcit, nans = fcit_graph(data, lay, args.eta, conditioning=args.conditioning)
         s_ours, s_fcit = ours.metrics(true)["shd"], theirs.metrics(true)["shd"]
         totals += (t_ours, t_fcit, s_ours, s_fcit)
-        print(f"{k:3d} {true.num_edges:5d} {t_ours:8.3f} {t_fcit:8.2f} {t_fcit / t_ours:6.0f}x {s_ours:9d} {s_fcit:9d} {nans:8d}")
+        first = (f" {discover(data, lay, eta=args.eta, conditioning=args.conditioning).metrics(true)['shd']:8d}"
+                 if args.refine else "")
+        print(f"{k:3d} {true.num_edges:5d} {t_ours:8.3f} {t_fcit:8.2f} {t_fcit / t_ours:6.0f}x {s_ours:9d} {s_fcit:9d} {nans:8d}"
+              + first)
     print(f"total: ours {totals[0]:.2f} s, fcit {totals[1]:.1f} s, speed ratio {totals[1] / totals[0]:.0f}x; "
           f"mean SHD ours {totals[2] / len(runs):.2f}, fcit {totals[3] / len(runs):.2f}")
 

@@ -129,7 +129,7 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError(f"discovery.test={cfg.discovery.test!r} is not one of ('conditional', 'marginal').")
     if cfg.discovery.get("conditioning", "target") not in CONDITIONING:
         raise ValueError(f"discovery.conditioning={cfg.discovery.conditioning!r} is not one of {CONDITIONING}.")
-    for flag in ("screening", "interactions"):
+    for flag in ("screening", "interactions", "refine"):
         if not isinstance(cfg.discovery.get(flag, False), bool):
             raise ValueError(f"discovery.{flag} must be true or false, got {cfg.discovery.get(flag)!r}.")
     if not 0.0 < cfg.discovery.eta < 1.0:
@@ -326,7 +326,8 @@ def train(cfg: DictConfig) -> dict:
                                    min_samples=cfg.discovery.min_samples, screening=cfg.discovery.screening,
                                    min_informative=cfg.discovery.min_informative,
                                    conditioning=cfg.discovery.get("conditioning", "target"),
-                                   interactions=cfg.discovery.get("interactions", False)))
+                                   interactions=cfg.discovery.get("interactions", False),
+                                   refine=cfg.discovery.get("refine", False)))
             log.info("offline graph from %d random transitions: %d edges", data.numel(), graph.num_edges)
         history, env_steps, resumed_wall = run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
                                                         true_graph, logger, device)
@@ -434,6 +435,7 @@ def run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
             min_informative=cfg.discovery.min_informative, on_discovery=lambda g, m: picture(g, m),
             conditioning=cfg.discovery.get("conditioning", "target"),
             interactions=cfg.discovery.get("interactions", False),
+            refine=cfg.discovery.get("refine", False),
         )
         discovery.register(trainer)
 

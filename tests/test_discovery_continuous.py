@@ -114,6 +114,56 @@ def test_conditioning_on_all_sources_removes_edges_through_an_omitted_parent():
     assert p[1, 2] > ETA and p[0, 2] < ETA
 
 
+def _proxy_data(n=1500, seed=0):
+    """y' depends on v only; x is a noisy copy of v (a proxy of the parent)."""
+    layout = NodeLayout([Node("v", 1, "continuous"), Node("x", 1, "continuous"), Node("y", 1, "continuous")],
+                        [Node("a", 1, "continuous")])
+    g = torch.Generator().manual_seed(seed)
+    v = torch.randn(n, 1, generator=g)
+    x = v + 0.3 * torch.randn(n, 1, generator=g)
+    y, a = torch.randn(n, 1, generator=g), torch.randn(n, 1, generator=g)
+    nxt = torch.cat([v + 0.5 * torch.randn(n, 1, generator=g), x + 0.5 * torch.randn(n, 1, generator=g),
+                     torch.sin(2 * v) + 0.3 * torch.randn(n, 1, generator=g)], -1)
+    return TensorDict({"observation": torch.cat([v, x, y], -1), "action": a, ("next", "observation"): nxt}, [n]), layout
+
+
+def test_refine_drops_a_proxy_edge_given_the_other_kept_parents():
+    from torchrl_grader.discovery import refine_edges
+
+    data, layout = _proxy_data()
+    first = discover(data, layout)  # the "target" sets (y, a) keep the proxy x -> y
+    assert first.adjacency[1, 2] and first.adjacency[0, 2]
+    refined = discover(data, layout, refine=True)
+    assert not refined.adjacency[1, 2] and refined.adjacency[0, 2]  # x -> y given v: gone; v -> y given x: kept
+    assert not (refined.adjacency & ~first.adjacency).any()  # only removes edges
+    assert torch.equal(refine_edges(data, layout, first.adjacency), refined.adjacency)
+    # on a random mixed graph the refinement keeps the true edges the first level found
+    mixed = NodeLayout([Node("p", 2, "continuous"), Node("c", 3), Node("q", 1, "continuous")],
+                       [Node("a", 2, "continuous"), Node("b", 2)])
+    true = random_graph(mixed, p_edge=0.35, seed=4)
+    mdata = synthetic_transitions(mixed, true, 1500, seed=1, correlation=0.0)
+    one, two = (discover(mdata, mixed, conditioning="all", refine=r).adjacency for r in (False, True))
+    assert not (two & ~one).any() and not ((one & true.adjacency) & ~two).any()
+
+
+def test_refine_errors_and_explicit_sets():
+    from test_discovery import synthetic
+
+    cat_data, cat_layout, _ = synthetic(500, seed=0)
+    with pytest.raises(ValueError, match="refine needs the regression test"):
+        discover(cat_data, cat_layout, refine=True)
+    data, layout = _proxy_data(400)
+    mask = torch.zeros(4, 3, dtype=torch.bool)
+    mask[1, 2] = True
+    p_given_v = _pvalues(data, layout, mask=mask, sets={(1, 2): [0]})
+    assert p_given_v[1, 2] > ETA and _pvalues(data, layout, mask=mask, sets={(1, 2): [3]})[1, 2] < ETA
+    assert (p_given_v[~mask] == 1).all()
+    with pytest.raises(ValueError, match="no conditioning set for the tested pair \\(1, 2\\)"):
+        _pvalues(data, layout, mask=mask, sets={})
+    with pytest.raises(ValueError, match="not the source 1"):
+        _pvalues(data, layout, mask=mask, sets={(1, 2): [1, 0]})
+
+
 def test_conditioning_on_all_sources_mixed_layout():
     # Categorical targets (one-hot regression) with continuous and categorical sources.
     layout = NodeLayout([Node("p", 2, "continuous"), Node("c", 3), Node("q", 1, "continuous")],

@@ -65,6 +65,7 @@ def test_unknown_config_key_is_rejected():
     ("discovery.eta=1.5", r"discovery.eta must lie in \(0, 1\)"),
     ("discovery.conditioning=granger", "discovery.conditioning='granger' is not one of"),
     ("discovery.interactions=maybe", "discovery.interactions must be true or false"),
+    ("discovery.refine=1", "discovery.refine must be true or false"),
     ("eval.final_episodes=0", "eval.final_episodes must be a positive integer"),
     ("planner.num_candidates=-3", "planner.num_candidates must be a positive integer"),
     ("planner.epsilon=2", r"planner.epsilon must lie in \[0, 1\]"),

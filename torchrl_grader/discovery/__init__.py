@@ -13,7 +13,7 @@ from .regression import CONDITIONING, conditioning_sets, regression_pvalues
 
 __all__ = ["discover", "independence_pvalues", "categorical_pvalues", "regression_pvalues", "conditioning_sets",
            "TESTS", "STATISTICS", "CATEGORICAL_PAIRS", "DEFAULT_TEST", "CONDITIONING", "interaction_parents",
-           "screen_state_parents", "informative_counts"]
+           "screen_state_parents", "informative_counts", "refine_edges", "REFINE_Z_FEATURES"]
 
 
 CATEGORICAL_PAIRS = ("chi2", "regression")
@@ -98,6 +98,50 @@ def independence_pvalues(
     return pvalues
 
 
+# Restricted-model frequencies of the refinement test (``min(REFINE_Z_FEATURES, n / 4)``): the
+# conditioning sets are the kept parents (a few nodes), far smaller than "all". Measured on Crash
+# (benchmarks/discovery_continuous.py --conditioning all --refine, 2 data sets of 2000 transitions,
+# final SHD / added seconds): 128 -> 23 / 23 (+1.0 s), 256 -> 19 / 20 (+2.4 s), 512 -> 20 / 18 (+6.9 s).
+REFINE_Z_FEATURES = 256
+
+
+def refine_edges(
+    data: TensorDictBase,
+    layout: NodeLayout,
+    keep: torch.Tensor,
+    *,
+    eta: float = 0.01,
+    num_features: int = 24,
+    z_features: int = REFINE_Z_FEATURES,
+    ridge: float = 1e-3,
+    bandwidth: float | None = None,
+    generator: torch.Generator | int | None = None,
+    block_features: int | None = None,
+) -> torch.Tensor:
+    """The kept edges ``keep`` ``[M + N, M]`` that stay dependent given the target's other kept parents.
+
+    Each kept ``u -> v`` is tested with the regression test
+    (:func:`~torchrl_grader.discovery.regression.regression_pvalues`, the feature sizes of
+    ``conditioning="all"`` with ``z_features`` restricted-model frequencies) given
+    ``{w : keep[w, v], w != u}``, and kept when its p-value is ``< eta``. By the Markov property a
+    non-parent is independent of the target given any superset of the target's parents, so an edge
+    removed here was not needed if the first level kept every parent; a true parent stays dependent
+    given the others. Only removes edges (the result is a subset of ``keep``); after a first level
+    with ``test="marginal"`` it is still a conditional test, on the kept parents.
+
+    The other arguments are those of :func:`discover`.
+    """
+    obs, act, nxt = (data.get(k).reshape(-1, data.get(k).shape[-1]).cpu()
+                     for k in ("observation", "action", ("next", "observation")))
+    rows = layout.num_state + layout.num_action
+    sets = {(i, j): [q for q in range(rows) if keep[q, j] and q != i]
+            for i, j in torch.nonzero(keep).tolist()}
+    pvalues = regression_pvalues(obs, act, nxt, layout, test="conditional", mask=keep, num_features=num_features,
+                                 z_features=z_features, ridge=ridge, bandwidth=bandwidth, generator=generator,
+                                 conditioning="all", block_features=block_features, sets=sets)
+    return keep & (pvalues < eta)
+
+
 def discover(
     data: TensorDictBase,
     layout: NodeLayout,
@@ -119,6 +163,7 @@ def discover(
     conditioning: str = "target",
     block_features: int | None = None,
     interactions: bool = False,
+    refine: bool = False,
 ) -> CausalGraph:
     """Estimates the transition causal graph from a batch of transitions.
 
@@ -177,6 +222,16 @@ def discover(
             rare event, e.g. a door that has opened twice, whose causes no test can show yet.
             Targets without any event keep the usual rule. 0 (default) drops every edge without
             significant dependence (the paper's rule).
+        refine (bool): after the first-level test, test every kept edge ``u -> v`` again with the
+            regression test, given the *other kept parents* of ``v`` (a second, PC-style level,
+            :func:`refine_edges`), and drop it unless it is still dependent. If the first level
+            kept every parent of ``v``, a non-parent is independent of ``v_{t+1}`` given the others,
+            and the smaller conditioning set lets the restricted model fit the target far better
+            than a set of every other source does, so fewer edges are kept for dependence that the
+            restricted model merely failed to fit. It only removes edges. Layouts with continuous
+            nodes (or ``categorical_pairs="regression"``). Measured on Crash with
+            ``conditioning="all"`` (README, "Discovery"): SHD 31 / 38 -> 19 / 20 on two data sets.
+            Default False.
 
     Tests. All-categorical layouts use the chi-square tests of
     :mod:`~torchrl_grader.discovery.independence` (unchanged). Any pair that involves a continuous
@@ -208,6 +263,9 @@ def discover(
     """
     if not (isinstance(eta, (int, float)) and 0.0 < float(eta) < 1.0):
         raise ValueError(f"eta must lie in (0, 1), got {eta!r}.")
+    if refine and layout.all_categorical and categorical_pairs == "chi2":
+        raise ValueError("refine needs the regression test: an all-categorical layout uses the chi-square "
+                         "test unless categorical_pairs='regression' (screening is its order-1 step).")
     pvalues = independence_pvalues(
         data, layout, test=test, statistic=statistic, correction=correction, min_samples=min_samples,
         categorical_pairs=categorical_pairs, num_features=num_features, z_features=z_features, folds=folds,
@@ -215,6 +273,9 @@ def discover(
         block_features=block_features,
     )
     keep = pvalues < eta
+    if refine:
+        keep = refine_edges(data, layout, keep, eta=eta, num_features=num_features, ridge=ridge,
+                            bandwidth=bandwidth, generator=generator, block_features=block_features)
     if not isinstance(min_informative, int) or isinstance(min_informative, bool) or min_informative < 0:
         raise ValueError(f"min_informative must be an int >= 0, got {min_informative!r}.")
     if screening or min_informative or interactions:

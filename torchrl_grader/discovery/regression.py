@@ -161,6 +161,7 @@ def regression_pvalues(
     chunk_size: int = 32,
     conditioning: str = "target",
     block_features: int | None = None,
+    sets: dict[tuple[int, int], list[int]] | None = None,
 ) -> torch.Tensor:
     """p-values of "source_t independent of target_{t+1} given the conditioning set" for every pair.
 
@@ -195,6 +196,10 @@ def regression_pvalues(
             :data:`FEATURE_DEFAULTS` of ``conditioning``.
         chunk_size (int): pairs per batched solve (bounds memory at about
             ``chunk_size * n * (3 D + widths)`` floats).
+        sets (dict, optional): explicit conditioning sets, ``{(source, target): [source rows]}``
+            for every tested pair (rows of the adjacency, not containing the pair's source); they
+            replace the rule of ``conditioning``, whose feature defaults still apply. Used by
+            ``discover(refine=True)`` to condition each kept edge on the target's other kept parents.
 
     Returns:
         float64 tensor ``[M + N, M]`` of p-values.
@@ -237,7 +242,7 @@ def regression_pvalues(
     sources = list(cur) + list(acts)
     informative = torch.tensor([bool(b.abs().sum() > 0) for b in sources])
 
-    cond = conditioning_sets(layout, test, conditioning)
+    cond = conditioning_sets(layout, test, conditioning) if sets is None else _check_sets(sets, mask, m + na)
     pairs = [(i, j) for i, j in torch.nonzero(mask).tolist() if informative[i] and bool(nxt[j].abs().sum() > 0)]
     pvalues = torch.ones(m + na, m, dtype=torch.float64)
     if not pairs:
@@ -320,6 +325,19 @@ def regression_pvalues(
             for k, (i, j) in enumerate(chunk):
                 pvalues[i, j] = stats[k]
     return pvalues
+
+
+def _check_sets(sets, mask: torch.Tensor, rows: int) -> dict[tuple[int, int], list[int]]:
+    out = {}
+    for i, j in torch.nonzero(mask).tolist():
+        if (i, j) not in sets:
+            raise ValueError(f"sets has no conditioning set for the tested pair ({i}, {j}).")
+        cset = [int(q) for q in sets[i, j]]
+        if any(q < 0 or q >= rows for q in cset) or i in cset or len(set(cset)) != len(cset):
+            raise ValueError(f"conditioning set {cset} of pair ({i}, {j}): rows must be distinct, in "
+                             f"[0, {rows}) and not the source {i}.")
+        out[i, j] = sorted(cset)
+    return out
 
 
 def _cross_fitted_pvalues(a, b, y, held, ridge: float) -> torch.Tensor:

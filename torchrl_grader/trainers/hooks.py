@@ -52,6 +52,8 @@ class CausalDiscoveryHook(TrainerHookBase):
             ``"all"`` (see :func:`~torchrl_grader.discovery.discover`).
         interactions (bool): order-1 search for state parents that act only together with a
             partner (see :func:`~torchrl_grader.discovery.discover`). Default False.
+        refine (bool): re-test every kept edge given the target's other kept parents (layouts
+            with continuous nodes, see :func:`~torchrl_grader.discovery.discover`). Default False.
 
     Examples:
         >>> import torch
@@ -89,6 +91,7 @@ class CausalDiscoveryHook(TrainerHookBase):
         min_informative: int = 0,
         conditioning: str = "target",
         interactions: bool = False,
+        refine: bool = False,
     ):
         if every_episodes < 1:
             raise ValueError(f"every_episodes must be >= 1, got {every_episodes}.")
@@ -106,6 +109,7 @@ class CausalDiscoveryHook(TrainerHookBase):
         self.min_informative = min_informative
         self.conditioning = conditioning
         self.interactions = interactions
+        self.refine = refine
         self.min_samples = min_samples
         self.true_graph = true_graph
         self.done_key = done_key
@@ -130,7 +134,7 @@ class CausalDiscoveryHook(TrainerHookBase):
         data = self.recent()
         estimate = discover(data, self.graph.layout, eta=self.eta, test=self.test, min_samples=self.min_samples,
                             screening=self.screening, min_informative=self.min_informative,
-                            conditioning=self.conditioning, interactions=self.interactions)
+                            conditioning=self.conditioning, interactions=self.interactions, refine=self.refine)
         self.graph.update_(estimate)
         self.num_discoveries += 1
         metrics: dict[str, float] = {"graph_edges": float(self.graph.num_edges), "discovery_samples": float(data.numel())}

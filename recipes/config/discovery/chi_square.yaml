@@ -7,4 +7,5 @@ conditioning: target  # target: (v_t, a_t) sets | all: every other source (conti
 screening: false      # PC order-1 screening of state parents (see README, Discovery)
 interactions: false   # order-1 search for parents that act only with a partner (see README, Discovery)
 min_informative: 0    # keep the edges of targets with 1..min_informative-1 events (rare events)
+refine: false         # re-test kept edges given the target's other kept parents (continuous/mixed layouts)
 offline_episodes: 100 # random-policy episodes for graph_mode=offline
