@@ -114,10 +114,11 @@ def test_interaction_search_is_off_by_default_and_on_in_the_unlock_preset():
     assert config(["+experiment=unlock"]).discovery.min_informative == 20
 
 
-def test_conditioning_key_defaults_to_target_and_opts_in():
-    assert config(["+experiment=crash"]).discovery.conditioning == "target"
-    assert config(["+experiment=crash", "discovery.conditioning=all"]).discovery.conditioning == "all"
-    assert config([]).discovery.conditioning == "target"
+def test_conditioning_and_refine_defaults_and_the_crash_preset():
+    crash = config(["+experiment=crash"]).discovery
+    assert crash.conditioning == "all" and crash.refine is True
+    assert config(["+experiment=crash", "discovery.conditioning=target"]).discovery.conditioning == "target"
+    assert config([]).discovery.conditioning == "target" and config([]).discovery.refine is False
 
 
 def test_tiny_run_on_crash_discovers_a_mixed_graph(tmp_path):

@@ -18,7 +18,11 @@ planner:
   epsilon: 0.5
 discovery:
   window: 10000
-  # conditioning: all (every candidate edge given all other sources) took the Crash SHD from 84 to
-  # 45 on benchmark data, but its false-positive rate is 3.4 % at n = 400 (README, Discovery), and
-  # a run's early discoveries see windows that small: opt in with discovery.conditioning=all.
-  conditioning: target
+  # Every candidate edge given all other sources, then every kept edge again given the target's
+  # other kept parents (README, "Discovery"). On benchmark Crash data (2 x 2000 transitions) the
+  # SHD was 84 with the (v_t, a_t) sets of conditioning=target, 31 / 38 with conditioning=all, and
+  # 19 / 20 with refine on top (FCIT: 33 / 33). conditioning=all alone has a 3.4 % false-positive
+  # rate at n = 400, the size of a run's early windows; with refine no false positive was kept in
+  # the calibration scenario (0 of 2240 null pairs at n = 400, power 93 %).
+  conditioning: all
+  refine: true
