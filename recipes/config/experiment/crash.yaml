@@ -17,7 +17,11 @@ planner:
   gamma: 0.99
   epsilon: 0.5
 discovery:
-  window: 10000
+  # Discovery reads the 2000 most recent transitions, not the whole 10000-transition buffer: on
+  # Crash data more transitions made the graph worse (SHD with conditioning=all + refine, one data
+  # set: 19 at n = 2000, 27 at 4000, 54 at 10000; the first 2000 of the 10000: 19), because with
+  # more samples the test detects what the restricted model fails to fit (README, "Discovery").
+  window: 2000
   # Every candidate edge given all other sources, then every kept edge again given the target's
   # other kept parents (README, "Discovery"). On benchmark Crash data (2 x 2000 transitions) the
   # SHD was 84 with the (v_t, a_t) sets of conditioning=target, 31 / 38 with conditioning=all, and
