@@ -112,6 +112,8 @@ def test_interaction_search_is_off_by_default_and_on_in_the_unlock_preset():
     assert config([]).discovery.interactions is False
     assert config(["+experiment=unlock"]).discovery.interactions is True
     assert config(["+experiment=unlock"]).discovery.min_informative == 20
+    assert config(["+experiment=unlock"]).train_episodes == 400 and config([]).train_episodes == 200
+    assert config(["+experiment=unlock", "train_episodes=5"]).train_episodes == 5
 
 
 def test_conditioning_and_refine_defaults_and_the_crash_preset():

@@ -4,6 +4,11 @@
 defaults:
   - override /env: unlock
 
+# The paper does not state its Unlock training budget. With Chemistry's 200 episodes the learning
+# curves were still rising at the end (README, "Unlock results"); 400 episodes (6000 transitions,
+# within the paper's 10000-transition buffer) is this project's Unlock protocol.
+train_episodes: 400
+
 model:
   hidden_size: 64
   lr: 0.001
