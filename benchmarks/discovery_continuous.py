@@ -24,6 +24,7 @@ call of ``discover``, then one timed call; FCIT is timed once.
     python benchmarks/discovery_continuous.py --transitions 2000 --seeds 3
     python benchmarks/discovery_continuous.py --env crash --transitions 2000 --seeds 2
     python benchmarks/discovery_continuous.py --env crash --transitions 2000 --seeds 2 --conditioning all --refine
+    python benchmarks/discovery_continuous.py --env crash --seeds 3 --seed-offset 4 --conditioning all --refine
 """
 from __future__ import annotations
 
@@ -122,6 +123,8 @@ def main():
     p.add_argument("--layout", default="s:1,2,1,2,1;a:2", help="continuous layout of the synthetic data")
     p.add_argument("--transitions", type=int, default=2000)
     p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--seed-offset", type=int, default=0,
+                   help="data sets use seeds seed-offset .. seed-offset + seeds - 1 (e.g. sets not used to choose defaults)")
     p.add_argument("--p-edge", type=float, default=0.3)
     p.add_argument("--correlation", type=float, default=0.0, help="state correlation of the synthetic data")
     p.add_argument("--eta", type=float, default=0.01)
@@ -141,7 +144,7 @@ def main():
     torch.set_num_threads(args.threads)
     runs = []
     if args.env == "crash":
-        for seed in range(args.seeds):
+        for seed in range(args.seed_offset, args.seed_offset + args.seeds):
             data, layout, true = crash_transitions(args.transitions, args.setting, seed=seed)
             runs.append((data, layout, true))
     elif args.data:
@@ -150,7 +153,7 @@ def main():
         runs.append((saved["data"], layout, CausalGraph.from_dict(saved["graph"])))
     else:
         layout = _layout(args.layout)
-        for seed in range(args.seeds):
+        for seed in range(args.seed_offset, args.seed_offset + args.seeds):
             true = random_graph(layout, p_edge=args.p_edge, seed=seed)
             runs.append((synthetic_transitions(layout, true, args.transitions, seed=seed, correlation=args.correlation),
                          layout, true))
@@ -161,7 +164,7 @@ def main():
     print(f"{'set':>3s} {'true':>5s} {'ours s':>8s} {'fcit s':>8s} {'ratio':>7s} {'SHD ours':>9s} {'SHD fcit':>9s} {'fcit NaN':>8s}"
           + (f" {'SHD 1st':>8s}" if args.refine else ""))
     totals = np.zeros(4)
-    for k, (data, lay, true) in enumerate(runs):
+    for k, (data, lay, true) in enumerate(runs, start=0 if args.data else args.seed_offset):
         kw = dict(eta=args.eta, conditioning=args.conditioning, refine=args.refine)
         discover(data, lay, **kw)  # warm-up
         t = time.perf_counter()

@@ -69,7 +69,8 @@ def test_calibration_holds_at_larger_samples(n, reps):
 @pytest.mark.slow
 def test_conditioning_on_all_sources_calibration_and_power():
     """conditioning="all" (every other source in the conditioning set) at the size of a discovery
-    window: measured false-positive rate 0.36 % (2 of 560) at eta = 0.01, 6.8 % at 0.05, power 100 %."""
+    window: measured false-positive rate 1.25 % (7 of 560) at eta = 0.01, 7.9 % at 0.05, power 100 %
+    (0.36 % / 6.8 % with the earlier 512 restricted frequencies)."""
     layout, graph = _self_and_action_graph(8)
     null, alt = [], []
     for rep in range(10):
@@ -319,3 +320,33 @@ def test_leave_one_out_closed_form_matches_refitting():
     data = synthetic_transitions(layout, graph, 200, seed=0)
     assert torch.equal(_pvalues(data, layout), _pvalues(data, layout, folds=200))
     assert not torch.equal(_pvalues(data, layout), _pvalues(data, layout, folds=10))
+
+
+def test_shared_source_columns_give_the_per_pair_result():
+    # One source tested against several targets (every group of conditioning="all"): its columns
+    # are projected once ([1, n, fb]) instead of once per pair; the p-values must not change.
+    from torchrl_grader.discovery.regression import _cross_fitted_pvalues, _loo_pvalues, _loo_restricted
+
+    g = torch.Generator().manual_seed(1)
+    n, p = 150, 4
+    z, x = torch.randn(n, 3, generator=g), torch.randn(1, n, 2, generator=g)
+    w = torch.randn(3, 16, generator=g)
+    a = torch.cat([torch.ones(n, 1), z, torch.cos(z @ w), torch.sin(z @ w)], -1).double()
+    b = torch.cat([x, torch.cos(x @ torch.randn(2, 5, generator=g) + z[:, :1])], -1).double()
+    scale = torch.tensor([0.0, 0.2, 0.5, 2.0])[:, None, None]
+    y = (torch.randn(p, n, 2, generator=g) + z[:, 1:2] + scale * torch.sin(2 * x[..., :1])).double()
+    fit = _loo_restricted(a, 1e-3)
+    shared = _loo_pvalues(fit, b, y)
+    per_pair = _loo_pvalues(fit, b.expand(p, -1, -1).contiguous(), y)
+    assert torch.allclose(shared, per_pair, rtol=1e-9, atol=1e-12), (shared, per_pair)
+    held = [torch.tensor([i]) for i in range(n)]
+    assert torch.allclose(shared, _cross_fitted_pvalues(a, b.expand(p, -1, -1), y, held, 1e-3), rtol=1e-6, atol=1e-9)
+    assert shared[3] < ETA < shared[0]
+    # The public function takes that path for conditioning="all": the same p-values as one pair per
+    # solve (chunk_size=1, the same random features).
+    layout, graph = _self_and_action_graph(3)
+    data = synthetic_transitions(layout, graph, 300, seed=2, noise=0.5)
+    every = _pvalues(data, layout, conditioning="all")
+    alone = _pvalues(data, layout, conditioning="all", chunk_size=1)
+    assert torch.allclose(alone, every, rtol=1e-3, atol=1e-7), (alone, every)
+    assert torch.equal(alone < ETA, every < ETA)

@@ -101,8 +101,11 @@ def independence_pvalues(
 # Restricted-model frequencies of the refinement test (``min(REFINE_Z_FEATURES, n / 4)``): the
 # conditioning sets are the kept parents (a few nodes), far smaller than "all". Measured on Crash
 # (benchmarks/discovery_continuous.py --conditioning all --refine, 2 data sets of 2000 transitions,
-# final SHD / added seconds): 128 -> 23 / 23 (+1.0 s), 256 -> 19 / 20 (+2.4 s), 512 -> 20 / 18 (+6.9 s).
-REFINE_Z_FEATURES = 256
+# final SHD / added seconds, first level with 512 frequencies): 128 -> 23 / 23 (+1.0 s), 256 -> 19 / 20
+# (+2.4 s), 512 -> 20 / 18 (+6.9 s). 128 since the first level's default went to 384 (regression.FEATURE_DEFAULTS):
+# the pair 384 / 128 is what reaches >= 100x FCIT's speed with a lower SHD; 384 / 192 gave 29 / 23
+# on those two sets at ~0.3 s more.
+REFINE_Z_FEATURES = 128
 
 
 def refine_edges(
@@ -190,7 +193,7 @@ def discover(
             test used for every pair that involves a continuous node
             (:func:`~torchrl_grader.discovery.regression.regression_pvalues`): random Fourier
             frequencies of the source (24) and of the conditioning set (default 128, capped at ``n / 16``;
-            512 and ``n / 4`` with ``conditioning="all"``),
+            384 and ``n / 4`` with ``conditioning="all"``),
             cross-fitting folds (default ``None``: leave-one-out, in closed form), ridge penalty
             (1e-3), feature length scale (default 1.0), and the seed or ``torch.Generator`` of the random features and folds (default seed 0: the same
             data give the same graph).
@@ -230,7 +233,7 @@ def discover(
             than a set of every other source does, so fewer edges are kept for dependence that the
             restricted model merely failed to fit. It only removes edges. Layouts with continuous
             nodes (or ``categorical_pairs="regression"``). Measured on Crash with
-            ``conditioning="all"`` (README, "Discovery"): SHD 31 / 38 -> 19 / 20 on two data sets.
+            ``conditioning="all"`` (README, "Discovery"): SHD 35 / 36 / 28 -> 26 / 22 / 25 on three data sets.
             Default False.
 
     Tests. All-categorical layouts use the chi-square tests of

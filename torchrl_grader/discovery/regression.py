@@ -74,9 +74,15 @@ CONDITIONING = ("target", "all")
 # transitions, SHD): the "target" sizes plus 8 per-source frequencies 50 / 67; these 47 / 43.
 # bandwidth 0.5 gave 36 / 33 but is anti-conservative (false-positive rate 6 % at eta = 0.01, n = 2000,
 # in the calibration scenario of tests/test_discovery_continuous.py), so it is not the default.
+# z_features of "all": with refine=True on top (the Crash preset), Crash data sets 0-3 (final SHD,
+# seconds of the whole discover call, one thread): 512 -> 19 / 20 / 25 / 22 (~3.5 s), 384 ->
+# 29 / 25 / 32 / 22 (2.2-2.6 s), 256 -> 26-38 with block_features 4; block_features 4 instead of 8
+# saved ~0.4 s but raised the false-positive rate at n = 2000 to 2.3 % (above the 2 % bound).
+# 384 keeps SHD below FCIT's (33-37 on those sets) at >= 100x its speed; on the held-out sets 4-6:
+# SHD 26 / 22 / 25 vs FCIT 33 / 35 / 39, 113x (README, "Discovery").
 FEATURE_DEFAULTS = {
     "target": {"z_features": 128, "z_per_sample": 16, "bandwidth": 1.0, "block_features": 0},
-    "all": {"z_features": 512, "z_per_sample": 4, "bandwidth": 1.0, "block_features": 8},
+    "all": {"z_features": 384, "z_per_sample": 4, "bandwidth": 1.0, "block_features": 8},
 }
 
 
@@ -180,7 +186,7 @@ def regression_pvalues(
             features per pair. Default 24.
         z_features (int, optional): random Fourier frequencies of the restricted model (conditioning
             set only), at most ``n // 16`` (``n // 4`` with ``conditioning="all"``) and at least
-            ``num_features``. Default 128 (512 with ``conditioning="all"``).
+            ``num_features``. Default 128 (384 with ``conditioning="all"``).
         folds (int, optional): cross-fitting folds. Default ``None``: leave-one-out (``n`` folds),
             computed in closed form, the fastest and the limit that the calibration argument's
             symmetric case approaches as folds grow. An int ``k`` refits both models on ``k``
@@ -307,9 +313,16 @@ def regression_pvalues(
         for start in range(0, len(members), chunk_size):
             chunk = members[start:start + chunk_size]
             c = len(chunk)
-            extra = torch.zeros(c, n, dx + d + 2 * kb, dtype=f32)
+            # The source's columns depend only on the source and the conditioning set: when every
+            # pair of the chunk has the same source (always with conditioning="all", where the set
+            # determines the source), they are built and projected once for all its targets.
+            shared = len({i for i, _ in chunk}) == 1
+            extra = torch.zeros(1 if shared else c, n, dx + d + 2 * kb, dtype=f32)
             y = torch.zeros(c, n, dy, dtype=f32)
             for k, (i, j) in enumerate(chunk):
+                y[k, :, :nxt32[j].shape[1]] = nxt32[j]
+                if shared and k:
+                    continue
                 src = sources32[i]
                 extra[k, :, :src.shape[1]] = src
                 proj_x = torch.addmm(proj_z[:, :d], src, w_x32[:src.shape[1]],
@@ -317,11 +330,10 @@ def regression_pvalues(
                 torch.cos(proj_x, out=extra[k, :, dx:dx + d])
                 if kb:
                     extra[k, :, dx + d:] = block[i]
-                y[k, :, :nxt32[j].shape[1]] = nxt32[j]
             if held is None:
                 stats = _loo_pvalues(fit, extra, y)
             else:
-                stats = _cross_fitted_pvalues(restricted, extra, y, held, ridge)
+                stats = _cross_fitted_pvalues(restricted, extra.expand(c, -1, -1), y, held, ridge)
             for k, (i, j) in enumerate(chunk):
                 pvalues[i, j] = stats[k]
     return pvalues
@@ -404,7 +416,7 @@ def _loo_pvalues(restricted, b, y) -> torch.Tensor:
     """:func:`_cross_fitted_pvalues` with ``n`` folds of one sample (leave-one-out), in closed form.
 
     ``restricted``: :func:`_loo_restricted` of the shared design ``A``; ``b``: per-pair extra columns
-    ``[P, n, fb]``; ``y``: per-pair targets ``[P, n, dy]``. A ridge fit with penalty
+    ``[P, n, fb]``, or ``[1, n, fb]`` when every pair has the same ones (one source); ``y``: per-pair targets ``[P, n, dy]``. A ridge fit with penalty
     ``lam = ridge * (n - 1)`` on the unnormalised Gram matrix is the fit on ``n - 1`` samples of
     :func:`_cross_fitted_pvalues`; its leave-one-out residual is ``e_i / (1 - h_i)``, with ``e`` the
     full-data residual and ``h`` the diagonal of the hat matrix. The full model's hat matrix is the
@@ -416,17 +428,28 @@ def _loo_pvalues(restricted, b, y) -> torch.Tensor:
     pair and sample.
     """
     chol, q, h, lam = restricted
-    p, n, fb = b.shape
-    dy = y.shape[-1]
+    p, n, dy = y.shape
+    fb = b.shape[-1]
     fa = q.shape[1]
     f64 = torch.float64
-    # Both the source's columns and the target, for all pairs: one wide product with Q each way.
-    flat = torch.cat([b, y], -1).permute(1, 0, 2).reshape(n, p * (fb + dy))
-    proj = q.T @ flat  # [fa, p (fb + dy)] = L^-1 A^T [B, y]
-    resid = torch.addmm(flat, q, proj, alpha=-1.0).to(f64).reshape(n, p, fb + dy).permute(1, 0, 2)
-    c, e = resid[..., :fb], resid[..., fb:]  # the part of B, resp. y, the restricted model leaves
-    coef = torch.linalg.solve_triangular(chol.mT, proj.to(f64), upper=True).reshape(fa, p, fb + dy).permute(1, 0, 2)
-    gamma, beta_r = coef[..., :fb], coef[..., fb:]
+    if b.shape[0] == 1 and p > 1:
+        # One source's columns shared by every pair: project them once, then broadcast.
+        flat = torch.cat([b[0], y.permute(1, 0, 2).reshape(n, p * dy)], -1)
+        proj = q.T @ flat  # [fa, fb + p dy]
+        resid = torch.addmm(flat, q, proj, alpha=-1.0).to(f64)
+        c = resid[:, :fb][None]  # [1, n, fb]
+        e = resid[:, fb:].reshape(n, p, dy).permute(1, 0, 2)  # [p, n, dy]
+        coef = torch.linalg.solve_triangular(chol.mT, proj.to(f64), upper=True)
+        gamma = coef[:, :fb][None]
+        beta_r = coef[:, fb:].reshape(fa, p, dy).permute(1, 0, 2)
+    else:
+        # Both the source's columns and the target, for all pairs: one wide product with Q each way.
+        flat = torch.cat([b.expand(p, -1, -1), y], -1).permute(1, 0, 2).reshape(n, p * (fb + dy))
+        proj = q.T @ flat  # [fa, p (fb + dy)] = L^-1 A^T [B, y]
+        resid = torch.addmm(flat, q, proj, alpha=-1.0).to(f64).reshape(n, p, fb + dy).permute(1, 0, 2)
+        c, e = resid[..., :fb], resid[..., fb:]  # the part of B, resp. y, the restricted model leaves
+        coef = torch.linalg.solve_triangular(chol.mT, proj.to(f64), upper=True).reshape(fa, p, fb + dy).permute(1, 0, 2)
+        gamma, beta_r = coef[..., :fb], coef[..., fb:]
     ct = c.transpose(1, 2)
     schur = ct @ c + lam * (torch.eye(fb, dtype=f64) + gamma.transpose(1, 2) @ gamma)
     # C^T y = C^T e + lam Gamma^T beta_R (C^T A = lam Gamma^T), without the cancellation of B^T y - ...
@@ -434,7 +457,7 @@ def _loo_pvalues(restricted, b, y) -> torch.Tensor:
     chol_s = _cholesky(schur)
     g = c @ torch.cholesky_solve(cty, chol_s)  # [p, n, dy]: full minus restricted full-data fit
     w = torch.linalg.solve_triangular(chol_s, ct, upper=False)  # L_S^-1 C^T
-    k = (w * w).sum(1)  # [p, n]: the full model's extra leverages
+    k = (w * w).sum(1)  # [p or 1, n]: the full model's extra leverages
     # 1 - h and 1 - h - k are positive (ridge > 0); the clamp only guards against rounding when a
     # sample is fitted almost exactly (fewer samples than features).
     one_h = (1.0 - h).clamp_min(1e-12)[None, :]

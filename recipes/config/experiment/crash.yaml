@@ -18,14 +18,15 @@ planner:
   epsilon: 0.5
 discovery:
   # Discovery reads the 2000 most recent transitions, not the whole 10000-transition buffer: on
-  # Crash data more transitions made the graph worse (SHD with conditioning=all + refine, one data
+  # Crash data more transitions made the graph worse (SHD with conditioning=all + refine at 512 / 256 features, one data
   # set: 19 at n = 2000, 27 at 4000, 54 at 10000; the first 2000 of the 10000: 19), because with
   # more samples the test detects what the restricted model fails to fit (README, "Discovery").
   window: 2000
   # Every candidate edge given all other sources, then every kept edge again given the target's
   # other kept parents (README, "Discovery"). On benchmark Crash data (2 x 2000 transitions) the
-  # SHD was 84 with the (v_t, a_t) sets of conditioning=target, 31 / 38 with conditioning=all, and
-  # 19 / 20 with refine on top (FCIT: 33 / 33). conditioning=all alone has a 3.4 % false-positive
+  # SHD was 84 with the (v_t, a_t) sets of conditioning=target; with conditioning=all and refine on
+  # top, at the default feature sizes, 35 / 36 / 28 after the first level and 26 / 22 / 25 after
+  # refine on three data sets (FCIT: 33 / 35 / 39). conditioning=all alone has a 3.4 % false-positive
   # rate at n = 400, the size of a run's early windows; with refine no false positive was kept in
   # the calibration scenario (0 of 2240 null pairs at n = 400, power 93 %).
   conditioning: all
