@@ -370,3 +370,41 @@ def test_tied_chain_edges_are_mirrored_by_offset_and_read_in_the_same_role():
     # Two instances per group (Unlock's doors): a cross-instance edge has no other image.
     two = NodeLayout([Node("d0", 2), Node("d1", 2)], [Node("u", 2)], tied=[("d0", "d1")])
     assert set(CausalGraph.from_edges(two, [("d0", "d1")]).tied().edges()) == {("d0", "d1")}
+
+
+def test_no_gradient_path_equals_the_autograd_path_on_mixed_layouts():
+    # Without gradients the recursion takes the per-step gate terms as they are, overwrites the rows
+    # of targets that read a categorical source at a mixed step, and computes tanh as
+    # 2 sigmoid(2x) - 1 on CPU: all of it must give the autograd path's parameters.
+    from torchrl_grader.modules.world_model import _tanh_
+
+    x = torch.linspace(-12, 12, 10001)
+    assert (_tanh_(x.clone()) - torch.tanh(x)).abs().max() < 2e-7
+    layout = NodeLayout(
+        [Node("pos", 2, "continuous"), Node("flag", 3), Node("vel", 1, "continuous"), Node("mode", 4)],
+        [Node("force", 2, "continuous"), Node("switch", 2)],
+    )
+    adj = torch.zeros(6, 4, dtype=torch.bool)
+    adj[torch.arange(4), torch.arange(4)] = True
+    adj[1, 0] = adj[4, 0] = True  # pos reads flag (categorical), then force (continuous)
+    adj[0, 1] = adj[5, 1] = True  # flag reads pos (continuous), then switch (categorical)
+    adj[4, 2] = adj[3, 2] = adj[1, 2] = True  # vel: flag, mode, force
+    adj[2, 3] = True  # mode: vel
+    graph = CausalGraph(layout, adj)
+    torch.manual_seed(0)
+    model = CausalWorldModel(layout, graph, hidden_size=8)
+    # at least one parent step mixes targets with categorical and continuous sources
+    steps = model._structure()["recursive"][2]
+    assert any(not all_cat and not all_cont for _, _, all_cat, all_cont, *_ in steps)
+    obs, act = random_batch(layout, 64)
+    with_grad = model.forward_params(obs, act)
+    with torch.no_grad():
+        without = model.forward_params(obs, act)
+    assert torch.allclose(with_grad, without, atol=1e-5), (with_grad - without).abs().max()
+    # and a non-parent still cannot change a prediction on that path
+    obs2 = obs.clone()
+    obs2[:, 5] += 5.0  # vel (flat column 5) is a parent of mode only (and of itself)
+    with torch.no_grad():
+        moved = model.forward_params(obs2, act)
+    assert torch.equal(moved[:, 0], without[:, 0]) and torch.equal(moved[:, 1], without[:, 1])
+    assert not torch.allclose(moved[:, 3], without[:, 3])

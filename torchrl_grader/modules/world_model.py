@@ -290,6 +290,7 @@ class CausalWorldModel(NodeWorldModelBase):
             steps.append((
                 active, src.to(device), bool(self._src_is_cat[src].all()), bool((~self._src_is_cat[src]).all()),
                 (torch.arange(active) * self._num_values)[:, None].to(device),  # row offset of each target's gi table
+                torch.nonzero(self._src_is_cat[src]).flatten().to(device),  # targets reading a categorical source
             ))
         inverse = torch.argsort(order)  # un-permutes the output when ``targets`` are all of them
         # Every step's sources and gi-table row offsets, concatenated: one gather for all steps.
@@ -499,12 +500,12 @@ class CausalWorldModel(NodeWorldModelBase):
         ops (``baddbmm`` x2, ``sigmoid``, ``addcmul`` + ``tanh``, ``lerp``).
         """
         b, k, h, nv = observation.shape[0], len(order), self.hidden_size, self._num_values
-        cont_emb = (
+        cont_emb = None
+        if conts is not None:
             # one embedding per continuous source; tied instances share their type's weights
-            torch.tanh(torch.einsum("bsd,shd->bsh", conts, self.cont_weight.index_select(0, self._cont_slot))
-                       + self.cont_bias.index_select(0, self._cont_slot))
-            if conts is not None else None
-        )
+            pre = (torch.einsum("bsd,shd->bsh", conts, self.cont_weight.index_select(0, self._cont_slot))
+                   + self.cont_bias.index_select(0, self._cont_slot))
+            cont_emb = torch.tanh(pre) if torch.is_grad_enabled() else _tanh_(pre)
         w = self._recursion_weights(order, any(not step[3] for step in steps))
         emb = w["emb"]  # [V, H]
         w_ih, w_hh_rz, w_hh_n, b_hh_n, b_in, gi_table = (
@@ -528,29 +529,39 @@ class CausalWorldModel(NodeWorldModelBase):
             return torch.baddbmm(w["dec_bias"], hcur, w["dec_weight"])
         # Input-gate terms: rows of the (target, categorical value) table, one gather index for all
         # steps; with continuous sources the per-step terms themselves form the table.
+        per_step = None
         if all(step[2] for step in steps):
             table = gi_table
             idx = (rows.index_select(1, gather[0]).T + gather[1]).reshape(-1)
         else:
             gis = []
-            for active, src, all_cat, all_cont, value_offset in steps:
+            for active, src, all_cat, all_cont, value_offset, cat_pos in steps:
                 wi, bi = w_ih[:active], b_in[:active]
-                gi = None
-                if not all_cont:
+                if all_cat:
                     idx = rows.index_select(1, src).T + value_offset
                     gi = gi_table.index_select(0, idx.reshape(-1)).view(active, b, 3 * h)
-                if not all_cat:
+                else:
                     x = cont_emb[:, self._cont_row[src]].transpose(0, 1)  # [active, B, H]
-                    gi_c = torch.baddbmm(bi[:, None, :], x, wi.transpose(1, 2))
-                    gi = gi_c if gi is None else torch.where(self._src_is_cat[src][:, None, None], gi, gi_c)
-                gis.append(gi.reshape(-1, 3 * h))
-            table = torch.cat(gis, 0)
-            idx = torch.arange(table.shape[0], device=table.device)
+                    # bmm, then the bias: cheaper on CPU than baddbmm's broadcast copy of it
+                    gi = torch.bmm(x, wi.transpose(1, 2)).add_(bi[:, None, :])
+                    if not all_cont:
+                        # the targets that read a categorical source take their table rows instead
+                        idx = rows.index_select(1, src.index_select(0, cat_pos)).T + value_offset.index_select(0, cat_pos)
+                        cat_gi = gi_table.index_select(0, idx.reshape(-1)).view(len(cat_pos), b, 3 * h)
+                        gi = gi.index_copy(0, cat_pos, cat_gi) if torch.is_grad_enabled() else gi.index_copy_(0, cat_pos, cat_gi)
+                gis.append(gi)
+            if torch.is_grad_enabled():
+                table = torch.cat([gi.reshape(-1, 3 * h) for gi in gis], 0)
+                idx = torch.arange(table.shape[0], device=table.device)
+            else:
+                # Without gradients each step reads its own (fresh) gate terms: no concatenation
+                # and no gather of all of them (on Crash planning they were 27 % of the call).
+                table, idx, per_step = None, None, gis
         if torch.is_grad_enabled():
             tab_rz, tab_n = table.split([2 * h, h], -1)
             hs = _GRURecursion.apply(tab_rz, tab_n, idx, hcur, w_hh_rz, w_hh_n, b_hh_n, actives)  # [k, B, H], plan order
         else:
-            hs = _gru_recursion_no_grad(table, idx, hcur, w["w_hh"], w["b_gh"], actives)
+            hs = _gru_recursion_no_grad(table, idx, hcur, w["w_hh"], w["b_gh"], actives, per_step)
         return torch.baddbmm(w["dec_bias"], hs, w["dec_weight"])
 
     def _recursion_weights(self, order, need_gi_table: bool):
@@ -597,31 +608,53 @@ def _table_rows(codes: torch.Tensor, entry: tuple) -> torch.Tensor:
     return torch.addmm(offsets, codes.to(strides.dtype), strides).long()
 
 
+def _tanh_(x: torch.Tensor) -> torch.Tensor:
+    """In-place ``tanh`` of a fresh (non-leaf, no-autograd) tensor.
+
+    On CPU it is computed as ``2 sigmoid(2 x) - 1``: ATen's vectorised float ``tanh`` costs about
+    4x its ``sigmoid`` on the same tensor (AVX2 build of torch 2.13, [700, 32] floats: 97 vs 24 us,
+    one thread), and the four cheap passes of the identity stay below one ``tanh``. The identity is
+    exact; in float32 the two differ by at most a few 1e-8 (absolute). On other devices ``tanh_``.
+    """
+    if x.device.type != "cpu":
+        return x.tanh_()
+    return x.mul_(2.0).sigmoid_().mul_(2.0).sub_(1.0)
+
+
 def _gru_cell(gi: torch.Tensor, gh: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
     """PyTorch's GRU update from precomputed input and recurrent terms (gate order r, z, n)."""
     hs = h.shape[-1]
     gi_rz, gi_n = gi.split([2 * hs, hs], -1)
     gh_rz, gh_n = gh.split([2 * hs, hs], -1)
     r, z = torch.sigmoid(gi_rz + gh_rz).chunk(2, -1)
-    n = torch.tanh(torch.addcmul(gi_n, r, gh_n))
+    n = torch.addcmul(gi_n, r, gh_n)
+    n = torch.tanh(n) if torch.is_grad_enabled() else _tanh_(n)
     return torch.lerp(n, h, z)
 
 
-def _gru_recursion_no_grad(table, idx, h, w_hh, b_gh, actives):
+def _gru_recursion_no_grad(table, idx, h, w_hh, b_gh, actives, per_step=None):
     """:class:`_GRURecursion`'s forward without gradients: one gather of the input-gate rows
-    ``[R, 3H]`` and one ``baddbmm`` of the recurrent terms (``w_hh`` ``[k, H, 3H]``, bias ``b_gh``
-    ``[k, 1, 3H]`` zero on the r/z gates, whose recurrent bias is in the table) per step."""
+    ``[R, 3H]`` and one ``bmm`` of the recurrent terms (``w_hh`` ``[k, H, 3H]``; bias ``b_gh``
+    ``[k, 1, 3H]``, zero on the r/z gates, whose recurrent bias is in the table, so only its
+    new-gate part is added) per step. ``per_step``: instead of ``table`` / ``idx``, the gate terms
+    of each step ``[actives[l], B, 3H]`` (updated in place)."""
     b, hd = h.shape[1], h.shape[-1]
+    b_n = b_gh[..., 2 * hd:]
     off, hcur, finished = 0, h, []
-    for a in actives:
+    for step, a in enumerate(actives):
         if a < hcur.shape[0]:
             hcur, done = hcur.split([a, hcur.shape[0] - a])
             finished.append(done)
-        gi = table.index_select(0, idx[off:off + a * b]).view(a, b, 3 * hd)
+        if per_step is not None:
+            gi = per_step[step]
+        else:
+            gi = table.index_select(0, idx[off:off + a * b]).view(a, b, 3 * hd)
         off += a * b
-        gh = torch.baddbmm(b_gh[:a], hcur, w_hh[:a])
+        # bmm, then the new gate's recurrent bias added to its slice: on CPU a baddbmm with the
+        # [a, 1, 3H] bias broadcast took 1.7x as long at a = 10 (6.1 vs 3.6 ms, [10, 700, 96]).
+        gh = torch.bmm(hcur, w_hh[:a])
         rz = gi[..., : 2 * hd].add_(gh[..., : 2 * hd]).sigmoid_()
-        n = gi[..., 2 * hd:].addcmul_(rz[..., :hd], gh[..., 2 * hd:]).tanh_()
+        n = _tanh_(gi[..., 2 * hd:].addcmul_(rz[..., :hd], gh[..., 2 * hd:].add_(b_n[:a])))
         hcur = torch.lerp(n, hcur, rz[..., hd:])
     finished.append(hcur)
     return torch.cat(finished[::-1], 0) if len(finished) > 1 else hcur
@@ -658,7 +691,7 @@ class _GRURecursion(torch.autograd.Function):
             off += a * b
             rz = tab_rz.index_select(0, rows).view(a, b, 2 * hd).baddbmm_(hcur, w_rz[:a]).sigmoid_()
             ghn = torch.baddbmm(b_n[:a], hcur, w_n[:a])
-            n = tab_n.index_select(0, rows).view(a, b, hd).addcmul_(rz[..., :hd], ghn).tanh_()
+            n = _tanh_(tab_n.index_select(0, rows).view(a, b, hd).addcmul_(rz[..., :hd], ghn))
             hnew = torch.lerp(n, hcur, rz[..., hd:])
             saved.append((hcur, rz, n, ghn))
             hcur = hnew
