@@ -26,7 +26,6 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from torchrl_grader import CausalModelEnv
-from torchrl_grader.modules import BeamSearchPlanner, CategoricalCEMPlanner, RandomShootingPlanner
 from torchrl_grader.modules.base import NodeWorldModelBase
 from torchrl_grader.trainers.evaluation import evaluate_success
 
@@ -86,13 +85,9 @@ def main():
                                goal_nodes=getattr(base, "goal_nodes", None), reward_type=cfg.planner.reward,
                                device=torch.device("cpu"))
     pc = cfg.planner
-    if pc.kind == "beam":
-        planner, what = BeamSearchPlanner(model_env, pc.horizon, pc.beam_width, gamma=pc.gamma), f"beam width {pc.beam_width}"
-    elif pc.kind == "cem":
-        planner = CategoricalCEMPlanner(model_env, pc.horizon, pc.num_candidates, gamma=pc.gamma, optim_steps=pc.cem_iterations)
-        what = f"CEM {pc.num_candidates} x {pc.cem_iterations} iterations"
-    else:
-        planner, what = RandomShootingPlanner(model_env, pc.horizon, pc.num_candidates, gamma=pc.gamma), f"random shooting {pc.num_candidates}"
+    planner = recipe.build_planner(cfg, model_env)
+    what = {"beam": f"beam width {pc.beam_width}", "cem": f"CEM {pc.num_candidates} x {pc.cem_iterations} iterations"}.get(
+        pc.kind, f"random shooting {pc.num_candidates}")
     t0 = time.perf_counter()
     res = evaluate_success(test_env, planner, args.episodes, max_steps=cfg.env.max_steps)
     print(f"{cfg.env.name}-{cfg.env.setting} (test split), exact model, {what}, horizon {pc.horizon}, "

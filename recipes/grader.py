@@ -17,7 +17,8 @@ one episode):
 4. every ``eval.every_episodes`` episodes, test the greedy planner on the test split.
 
 The run folder (printed at the end) holds ``summary.json``, ``graph.json`` / ``graph.png``
-(discovered vs true), ``curves.csv`` / ``curves.png``, the CSV logs and the W&B (offline) files.
+(discovered vs true), ``curves.csv`` / ``curves.png``, ``model.pt`` (the final world model and its
+graph; ``recipes/model_errors.py`` replays it), the CSV logs and the W&B (offline) files.
 """
 from __future__ import annotations
 
@@ -104,6 +105,40 @@ def build_world_model(cfg: DictConfig, layout, graph: CausalGraph):
                               mine_hidden_size=cfg.model.mine_hidden_size, mine_lr=cfg.model.mine_lr,
                               mi_weight=cfg.model.mi_weight, reconstruction_weight=cfg.model.reconstruction_weight)
     raise ValueError(f"model.kind={kind!r} is not one of {MODEL_KINDS}.")
+
+
+
+def build_planner(cfg: DictConfig, model_env):
+    """The MPC planner of ``cfg.planner.kind`` on ``model_env`` (shared with the tools that replay
+    a run's planner: ``recipes/model_errors.py``, ``benchmarks/model_ceiling.py``)."""
+    pc = cfg.planner
+    if pc.kind == "beam":
+        return BeamSearchPlanner(model_env, pc.horizon, pc.beam_width, gamma=pc.gamma)
+    if pc.kind == "cem":
+        return CategoricalCEMPlanner(model_env, pc.horizon, pc.num_candidates, gamma=pc.gamma, optim_steps=pc.cem_iterations)
+    return RandomShootingPlanner(model_env, pc.horizon, pc.num_candidates, gamma=pc.gamma)
+
+
+def save_model(path: pathlib.Path, world_model, graph: CausalGraph, train_episodes: int) -> None:
+    """The trained world model as the final test uses it: its ``state_dict``, the graph it is
+    masked with and the training episodes behind it (``checkpoint.pt`` holds the last *periodic*
+    save and is deleted at the end of the run; this file stays, a few MB at most)."""
+    torch.save({"world_model": world_model.state_dict(), "graph": graph.adjacency.detach().cpu().clone(),
+                "train_episodes": int(train_episodes)}, path)
+
+
+def load_model(run_dir: pathlib.Path, cfg: DictConfig, layout) -> tuple:
+    """``(world_model, graph, train_episodes)`` of a finished run from its ``model.pt`` (see
+    :func:`save_model`)."""
+    path = pathlib.Path(run_dir) / "model.pt"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist: the run has not finished, trains no world model "
+                                "(graph_mode=random_policy), or predates model.pt (2026-12-17).")
+    saved = torch.load(path, weights_only=True)
+    graph = CausalGraph(layout, saved["graph"])
+    world_model = build_world_model(cfg, layout, graph)
+    world_model.load_state_dict(saved["world_model"])
+    return world_model, graph, int(saved["train_episodes"])
 
 
 MODEL_KINDS = ("gru", "ensemble", "rgcn", "soft_mask", "score", "icil")
@@ -307,13 +342,7 @@ def train(cfg: DictConfig) -> dict:
     world_model = build_world_model(cfg, layout, graph).to(device)
     model_env = CausalModelEnv(world_model, action_spec=train_env.action_spec, goal_nodes=goal_nodes,
                                reward_type=cfg.planner.reward, device=device)
-    if cfg.planner.kind == "beam":
-        planner = BeamSearchPlanner(model_env, cfg.planner.horizon, cfg.planner.beam_width, gamma=cfg.planner.gamma)
-    elif cfg.planner.kind == "cem":
-        planner = CategoricalCEMPlanner(model_env, cfg.planner.horizon, cfg.planner.num_candidates, gamma=cfg.planner.gamma,
-                                        optim_steps=cfg.planner.cem_iterations)
-    else:
-        planner = RandomShootingPlanner(model_env, cfg.planner.horizon, cfg.planner.num_candidates, gamma=cfg.planner.gamma)
+    planner = build_planner(cfg, model_env)
 
     if cfg.graph_mode == "random_policy":
         test_policy = None  # env.rollout without a policy takes uniform actions
@@ -331,6 +360,7 @@ def train(cfg: DictConfig) -> dict:
             log.info("offline graph from %d random transitions: %d edges", data.numel(), graph.num_edges)
         history, env_steps, resumed_wall = run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
                                                         true_graph, logger, device)
+        save_model(run_dir / "model.pt", world_model, graph, cfg.train_episodes)
         t_start -= resumed_wall
         test_policy = planner
 
