@@ -27,7 +27,7 @@ progress_bar: true
 checkpoint:
   every_batches: 10         # save the whole run state after every N collected batches (0: never)
   min_free_mb: 200          # refuse to start with less free disk space under the run folder
-  keep: false               # keep checkpoint.pt after the run has finished
+  keep: false               # keep checkpoint.pt (the last periodic save) after the run; the final model is model.pt
 resume: false               # true: continue the run in hydra.run.dir from its checkpoint.pt (same config)
 run_dir: ${hydra:runtime.output_dir}
 
