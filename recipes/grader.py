@@ -54,7 +54,7 @@ from torchrl_grader import (
     discover,
 )
 from torchrl_grader.discovery import CONDITIONING
-from torchrl_grader.envs import RoundRobinEnv
+from torchrl_grader.envs import EventSimilarityBonus, RecordContexts, RoundRobinEnv
 from torchrl_grader.envs.model_based import REWARD_TYPES
 from torchrl_grader.modules import BeamSearchPlanner, CategoricalCEMPlanner, EpsilonGreedyPlanner
 from torchrl_grader.modules.baselines import (
@@ -72,6 +72,7 @@ log = logging.getLogger("grader")
 
 GRAPH_MODES = ("discovered", "full", "true", "offline", "random_policy")
 PLANNERS = ("random_shooting", "cem", "beam")
+EXPLORE = ("none", "similarity")  # planner.explore: exploration bonus while collecting
 
 
 def build_world_model(cfg: DictConfig, layout, graph: CausalGraph):
@@ -156,6 +157,11 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError(f"planner.kind={cfg.planner.kind!r} is not one of {PLANNERS}.")
     if cfg.planner.reward not in REWARD_TYPES:
         raise ValueError(f"planner.reward={cfg.planner.reward!r} is not one of {REWARD_TYPES}.")
+    if cfg.planner.explore not in EXPLORE:
+        raise ValueError(f"planner.explore={cfg.planner.explore!r} is not one of {EXPLORE}.")
+    scale = cfg.planner.explore_scale
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 0.0 <= scale < float("inf"):
+        raise ValueError(f"planner.explore_scale must be a finite number >= 0, got {scale!r}.")
     if cfg.train_episodes < 1:
         raise ValueError(f"train_episodes must be >= 1, got {cfg.train_episodes}.")
     if cfg.device != "cpu" and not torch.cuda.is_available() and not str(cfg.device).startswith("cpu"):
@@ -434,12 +440,18 @@ def run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
     loss_module = FiniteLossGuard(CausalWorldModelLoss(world_model), on_failure=on_nonfinite)
     optimizer = torch.optim.Adam(world_model.param_groups(cfg.model.lr))
     policy = EpsilonGreedyPlanner(planner, eps=cfg.planner.epsilon)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.model.buffer_size), batch_size=cfg.model.batch_size)
+    if cfg.planner.explore == "similarity":
+        # Directed exploration of the goal's rare events, while collecting only (not the paper's).
+        bonus = EventSimilarityBonus(buffer, graph, planner.env.goal_nodes, scale=float(cfg.planner.explore_scale),
+                                     window=cfg.model.buffer_size)
+        planner.env.exploration_bonus = bonus
+        policy = RecordContexts(policy, bonus)
     total_frames = cfg.train_episodes * max_steps
     collector = Collector(
         train_env, policy, frames_per_batch=cfg.collector.frames_per_batch, total_frames=total_frames,
         init_random_frames=cfg.collector.init_random_frames, device=device,
     )
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.model.buffer_size), batch_size=cfg.model.batch_size)
     trainer = Trainer(
         collector=collector, total_frames=total_frames, frame_skip=1, optim_steps_per_batch=1,
         loss_module=loss_module, optimizer=optimizer, logger=logger, progress_bar=cfg.progress_bar,

@@ -58,6 +58,8 @@ def test_unknown_config_key_is_rejected():
     ("graph_mode=bogus", "graph_mode='bogus' is not one of"),
     ("planner.reward=shaped", "planner.reward='shaped' is not one of"),
     ("planner.kind=mppi", "planner.kind='mppi' is not one of"),
+    ("planner.explore=novelty", "planner.explore='novelty' is not one of"),
+    ("planner.explore_scale=-1", "planner.explore_scale must be a finite number >= 0"),
     ("env.graph=tree", "Unknown graph 'tree'"),
     ("env.setting=C", "no composition setting"),
     ("env.setting=X", r"env.setting='X' is not one of \('I', 'S', 'C'\)"),

@@ -1,12 +1,13 @@
 """A TorchRL model-based env that steps a :class:`CausalWorldModel` with a goal-conditioned reward."""
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Callable, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, MultiOneHot, OneHot, TensorSpec, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
+from torchrl.envs.utils import ExplorationType, exploration_type
 
 from ..graph import NodeLayout
 from ..modules.base import NodeWorldModelBase
@@ -70,6 +71,11 @@ class CausalModelEnv(ModelBasedEnvBase):
 
     ``done`` / ``terminated`` are set when every goal node matches (most likely values).
 
+    With ``exploration_bonus`` (e.g. :class:`~torchrl_grader.envs.EventSimilarityBonus`), its value
+    at each step's ``(observation, action)`` is added to the reward while the exploration type is
+    ``RANDOM`` or unset (a collector gathering training data), never under ``DETERMINISTIC``
+    (testing), the same rule as :class:`~torchrl_grader.modules.EpsilonGreedyPlanner`'s.
+
     A finished imagined episode is **absorbing**: the env has no start-state distribution of its
     own, so it never resets inside a rollout. A step taken from a tensordict whose ``"done"`` is
     set keeps the observation, gives reward 0 and stays done. Rollouts with
@@ -88,6 +94,8 @@ class CausalModelEnv(ModelBasedEnvBase):
             goal vector's order. Default: every state node (goal = full state).
         reward_type (str): ``"dense"``, ``"sparse"``, ``"expected_dense"`` or ``"expected_sparse"``.
         goal_tolerance (float): per-coordinate tolerance for continuous goal nodes.
+        exploration_bonus (callable, optional): ``bonus(observation, action) -> [*batch, 1]``, added
+            to the reward while exploring (above).
         device (torch.device, optional): device of the env.
 
     Examples:
@@ -111,6 +119,7 @@ class CausalModelEnv(ModelBasedEnvBase):
         goal_nodes: Sequence[str] | None = None,
         reward_type: str = "dense",
         goal_tolerance: float = 0.05,
+        exploration_bonus: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
         device: torch.device | str | None = None,
     ):
         if not isinstance(world_model, NodeWorldModelBase):
@@ -127,6 +136,9 @@ class CausalModelEnv(ModelBasedEnvBase):
         self.layout = layout
         self.reward_type = reward_type
         self.goal_tolerance = goal_tolerance
+        if exploration_bonus is not None and not callable(exploration_bonus):
+            raise TypeError(f"exploration_bonus must be callable, got {type(exploration_bonus).__name__}.")
+        self.exploration_bonus = exploration_bonus
         names = layout.state_names
         goal_nodes = list(names if goal_nodes is None else goal_nodes)
         unknown = [g for g in goal_nodes if g not in names]
@@ -233,6 +245,8 @@ class CausalModelEnv(ModelBasedEnvBase):
         if expected:
             p = self.goal_probabilities(params, desired).to(reward.dtype)
             reward = p.mean(-1, keepdim=True) - 1.0 if self.reward_type == "expected_dense" else p.prod(-1, keepdim=True)
+        if self.exploration_bonus is not None and exploration_type() in (ExplorationType.RANDOM, None):
+            reward = reward + self.exploration_bonus(obs, action).to(reward.dtype)
         if finished is not None:  # ... with reward 0, and stays done
             reward = torch.where(finished, torch.zeros_like(reward), reward)
             done = done | finished
