@@ -23,6 +23,7 @@ MODULES = [
     "torchrl_grader.modules.planners",
     "torchrl_grader.objectives.world_model_loss",
     "torchrl_grader.envs.model_based",
+    "torchrl_grader.envs.exploration",
     "torchrl_grader.envs.transforms",
     "torchrl_grader.trainers.hooks",
     "torchrl_grader.trainers.checkpoint",

@@ -210,6 +210,22 @@ class RecordContexts(TensorDictModuleBase):
         bonus: an object with ``observe(observation, action)``.
         observation_key, action_key (NestedKey): where to read them. Defaults ``"observation"`` and
             ``"action"``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> class Counter:
+        ...     seen = 0
+        ...     def observe(self, observation, action):
+        ...         self.seen += observation.shape[0]
+        >>> policy = TensorDictModule(lambda obs: torch.ones(obs.shape[0], 2), ["observation"], ["action"])
+        >>> counter = Counter()
+        >>> recorder = RecordContexts(policy, counter)
+        >>> recorder(TensorDict({"observation": torch.zeros(3, 4)}, [3]))["action"].shape
+        torch.Size([3, 2])
+        >>> counter.seen
+        3
     """
 
     def __init__(self, policy: TensorDictModuleBase, bonus, observation_key="observation", action_key="action"):
