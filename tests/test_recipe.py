@@ -116,6 +116,8 @@ def test_interaction_search_is_off_by_default_and_on_in_the_unlock_preset():
     assert config(["+experiment=unlock"]).discovery.min_informative == 20
     assert config(["+experiment=unlock"]).train_episodes == 400 and config([]).train_episodes == 200
     assert config(["+experiment=unlock", "train_episodes=5"]).train_episodes == 5
+    assert config([]).planner.explore == "none" and config(["+experiment=stack"]).planner.explore == "none"
+    assert config(["+experiment=unlock"]).planner.explore == "similarity"
 
 
 def test_conditioning_and_refine_defaults_and_the_crash_preset():

@@ -25,6 +25,13 @@ planner:
   num_candidates: 100
   gamma: 0.99
   epsilon: 0.4
+  # Not the paper's: directed exploration of the doors' opening (EventSimilarityBonus; README,
+  # "Unlock results"). The door opens where the agent's row equals the door's, learned per row, and
+  # a row the door never opened in stays flat for the planner; the bonus sends the agent, while
+  # collecting, to untried contexts one or two parents away from a seen opening. Unlock-C, 5 seeds:
+  # 73.8 +- 32.2 % without, see the README for the figures with it. planner.explore=none: the paper's.
+  explore: similarity
+  explore_scale: 0.5
 discovery:
   window: 10000
   # The door opens where the agent's row equals the door's row: neither row alone is dependent on
