@@ -29,7 +29,8 @@ planner:
   # "Unlock results"). The door opens where the agent's row equals the door's, learned per row, and
   # a row the door never opened in stays flat for the planner; the bonus sends the agent, while
   # collecting, to untried contexts one or two parents away from a seen opening. Unlock-C, 5 seeds:
-  # 73.8 +- 32.2 % without, 92.5 +- 9.6 % with it (README). planner.explore=none: the paper's.
+  # 73.8 +- 32.2 % without, 92.5 +- 9.6 % with it; with it Unlock-I 98.0 +- 1.7 %, Unlock-S
+  # 93.6 +- 3.9 % (5 seeds each, README). planner.explore=none: the paper's.
   explore: similarity
   explore_scale: 0.5
 discovery:
