@@ -26,6 +26,11 @@ Dynamics
 True graph (derived from the code by interventions, :meth:`StackEnv.derive_true_graph`)
     ``colour{i}' <- colour{i}, colour{i-1}, action colour, action stop`` and
     ``shape{i}' <- shape{i}, shape{i-1}, action shape, action stop``: 38 edges.
+    The paper's figure of true graphs draws Stack with 7 nodes without naming them; our reading is
+    the per-slot template of this graph, which has exactly 7: the slot's colour and shape, the
+    colour and shape of the slot below, and the three action nodes. With ``tied_slots`` that
+    template is what the shared mechanisms learn; the 13-node graph here is its expansion over 5
+    slots.
 
 Reward and episode
     ``success_reward`` (1) and ``terminated`` when the tower equals the goal (every slot, empty ones
