@@ -77,8 +77,9 @@ def fcit_graph(data, layout: NodeLayout, eta: float, test: str = "conditional", 
     return (graph.tied() if layout.tied else graph), time.perf_counter() - start, nans
 
 
-def crash_transitions(transitions: int, setting: str = "I", seed: int = 0, noise: float = 0.3):
-    """``transitions`` Crash transitions (training split of ``setting``) and the true graph.
+def crash_transitions(transitions: int, setting: str = "I", seed: int = 0, noise: float = 0.3,
+                      scene: str = "parked"):
+    """``transitions`` Crash transitions (training split of ``setting``, start ``scene``) and the true graph.
 
     Every episode is, with probability 1/2, the scripted expert (:meth:`CrashEnv.expert_action`)
     plus Gaussian noise of standard deviation ``noise`` (clipped to [-1, 1]), otherwise uniform
@@ -87,7 +88,7 @@ def crash_transitions(transitions: int, setting: str = "I", seed: int = 0, noise
     from tensordict import TensorDict
     from grader_envs import CrashEnv
 
-    env = CrashEnv(setting=setting, split="train")
+    env = CrashEnv(setting=setting, split="train", scene=scene)
     rng = np.random.default_rng(seed)
     obs_l, act_l, nxt_l = [], [], []
     ep = 0
@@ -132,6 +133,8 @@ def main():
     p.add_argument("--env", choices=("synthetic", "crash"), default="synthetic",
                    help="crash: --seeds data sets of --transitions Crash transitions instead of synthetic data")
     p.add_argument("--setting", default="I", help="Crash setting (training split) with --env crash")
+    p.add_argument("--scene", default="parked", choices=("parked", "open"),
+                   help="Crash start scene with --env crash (the README's Crash figures before 2026-12-17: open)")
     p.add_argument("--conditioning", choices=CONDITIONING, default="target",
                    help="conditioning sets of both tests (discover's conditioning=): target = (v_t, a_t) style, "
                         "all = every other source")
@@ -145,7 +148,7 @@ def main():
     runs = []
     if args.env == "crash":
         for seed in range(args.seed_offset, args.seed_offset + args.seeds):
-            data, layout, true = crash_transitions(args.transitions, args.setting, seed=seed)
+            data, layout, true = crash_transitions(args.transitions, args.setting, seed=seed, scene=args.scene)
             runs.append((data, layout, true))
     elif args.data:
         saved = torch.load(args.data, weights_only=False)

@@ -22,12 +22,25 @@ Scene (metres; x along the road, y across it, the ego drives towards +x)
       centre (along the ego's heading), and in the ego's line of sight: the segment from the ego's
       centre to the pedestrian's centre does not cross Car 1's rectangle.
     * **Pedestrians**: 0.6 m x 0.6 m highway-env vehicles, at most 3 m/s, steering up to 60 deg,
-      accelerating up to 3 m/s^2; they start standing on the sidewalk (``y = 8.5``) facing along the road,
-      ``d`` metres ahead of the ego. They cannot cross the median (``y >= -1.7``) or leave the
-      sidewalk (``y <= 10.5``).
-    * **Car 1**: starts in its lane 5-15 m ahead of the ego at 0-5 m/s, at most 12 m/s, up to
-      4 m/s^2 and 30 deg of steering; it stays within its lane (``2.2 <= y <= 6``: it never touches
-      the ego's lane), so its only effect on the ego is blocking the ego's view.
+      accelerating up to 3 m/s^2; they start standing ``d`` metres ahead of the ego (where, see
+      *start scene*). They cannot cross the median (``y >= -1.7``) or leave the sidewalk
+      (``y <= 10.5``).
+    * **Car 1**: at most 12 m/s, up to 4 m/s^2 and 30 deg of steering; it stays within its lane
+      (``2.2 <= y <= 6``: it never touches the ego's lane), so its only effect on the ego is
+      blocking the ego's view.
+
+    Start scene (``scene``; the dynamics are the same in both)
+        ``"parked"`` (default, since 2026-12-17): Car 1 stands (0-1 m/s) in its lane (``y`` in
+        ``[3.5, 4.5]``) with its centre 1.5-3.5 m before pedestrian 0, and the pedestrians wait
+        at the kerb (``y = 6.5``) facing the road: the classic occluded-pedestrian scene, in which
+        the agent must keep Car 1 in place and time the crossing. ``"open"`` (the scene before):
+        Car 1 drives in its lane 5-15 m ahead of the ego at 0-5 m/s, and the pedestrians stand
+        on the sidewalk (``y = 8.5``) facing along the road, so the agent must first bring Car 1
+        to a stop beside them and walk them to the kerb. Measured with the exact dynamics as the
+        planner's model (``benchmarks/crash_planning_ceiling.py``, the paper's random shooting
+        1000 x 20, test split): the open scene is almost out of reach of random shooting (Crash-I
+        0.10 over 10 episodes; uniform random actions crashed in 0 of 1000 episodes), the parked
+        one is not (README, "Crash").
     * **Cars 2 and 3**: like Car 1, on the far carriageway (``-11 <= y <= -5``), starting 0-80 m
       ahead at 2-8 m/s. The median keeps them away from the ego and the pedestrians, and they
       are not in the line-of-sight test (from the near carriageway to a pedestrian on the near
@@ -87,8 +100,7 @@ Goal and reward
 
 Settings (``setting`` x ``split``)
     ``d`` is the initial ego-pedestrian distance along the road (the ego is at
-    ``y = 0``, the pedestrian at ``y = 8.5``, so the Euclidean distance ``sqrt(d^2 + 8.5^2)`` is
-    a function of it). ``I``: ``d`` uniform in ``[20, 32]``, train = test. ``S``: ``d = 26`` in
+    ``y = 0``, the pedestrian at a fixed ``y``, so the Euclidean distance is a function of it). ``I``: ``d`` uniform in ``[20, 32]``, train = test. ``S``: ``d = 26`` in
     training (the spurious shortcut of the paper), uniform in ``[20, 32]`` at test. The range keeps
     the ego (6 m/s) able to reach the pedestrians within 30 steps. ``C``: one pedestrian in
     training, two at test, the second 1.2-2 m beyond the first along the road; both must be hit.
@@ -105,10 +117,11 @@ interventions: :meth:`CrashEnv.derive_true_graph`)
     Cars 2 and 3 are parents of nothing but themselves.
 
 :meth:`CrashEnv.expert_action` is a scripted policy (Car 1 parks just before the pedestrians'
-column, the pedestrians step in front of it, hidden, and run across when the ego is about to pass)
-that reaches the goal in more than half of the ``I`` episodes (about 60 %): the task is solvable.
-Its timing is open-loop, so it is much weaker with two pedestrians (setting ``C`` test, about 5 %:
-both must be hit before the ego stops); a learned planner can do better.
+column, the pedestrians step in front of it, hidden, and run across when the ego is about to pass).
+Over 200 test episodes it reaches the goal in 99.5 % of the ``I`` episodes of the parked scene
+(58 % in the open scene). Its timing is open-loop, so it is much weaker with two pedestrians
+(setting ``C`` test: 31 % parked, 10.5 % open; both must be hit before the ego stops); a learned
+planner can do better.
 """
 from __future__ import annotations
 
@@ -127,14 +140,17 @@ from torchrl_grader.graph import CausalGraph, Node, NodeLayout
 
 from .interventions import intervention_graph_flat
 
-__all__ = ["CrashEnv", "SETTINGS", "SPLITS", "OBJECTS"]
+__all__ = ["CrashEnv", "SETTINGS", "SPLITS", "SCENES", "OBJECTS"]
 
 SETTINGS = ("I", "S", "C")
+SCENES = ("parked", "open")
 SPLITS = ("train", "test")
 OBJECTS = ("ego", "ped0", "ped1", "car1", "car2", "car3")
 NOT_HIT, HIT, ABSENT = range(3)
 DT = 0.2
-PED_Y0 = 8.5
+PED_Y0 = 8.5  # scene "open": the pedestrians stand on the sidewalk, facing along the road
+PED_KERB_Y = 6.5  # scene "parked": they stand at the kerb, facing the road
+CAR1_PARKED_BEHIND = (1.5, 3.5)  # scene "parked": Car 1's centre this far (m) before pedestrian 0
 DISTANCE_RANGE = (20.0, 32.0)
 TRAIN_DISTANCE_S = 26.0
 DETECT_AHEAD, DETECT_BEHIND, DETECT_Y = 15.0, 1.0, (-4.0, 8.0)
@@ -234,6 +250,7 @@ class CrashEnv(gym.Env):
             (``terminated``). Default: on the test split only.
         render_mode (str, optional): ``"rgb_array"`` (highway-env's renderer, offscreen; needs no
             display).
+        scene (str): start scene, ``"parked"`` (default) or ``"open"`` (see the module docstring).
 
     Examples:
         >>> import gymnasium as gym
@@ -250,9 +267,11 @@ class CrashEnv(gym.Env):
     render_size = (600, 160)
 
     def __init__(self, setting: str = "I", split: str = "train", max_steps: int = 30,
-                 end_on_success: bool | None = None, render_mode: str | None = None):
+                 end_on_success: bool | None = None, render_mode: str | None = None, scene: str = "parked"):
         if setting not in SETTINGS:
             raise ValueError(f"Unknown setting {setting!r} for Crash; expected one of {SETTINGS}.")
+        if scene not in SCENES:
+            raise ValueError(f"Unknown scene {scene!r} for Crash; expected one of {SCENES}.")
         if split not in SPLITS:
             raise ValueError(f"Unknown split {split!r}; expected one of {SPLITS}.")
         if not isinstance(max_steps, (int, np.integer)) or isinstance(max_steps, bool) or max_steps < 1:
@@ -260,6 +279,7 @@ class CrashEnv(gym.Env):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"Unknown render_mode {render_mode!r}; expected one of {self.metadata['render_modes']}.")
         self.setting, self.split, self.max_steps = setting, split, int(max_steps)
+        self.scene = scene
         self.render_mode = render_mode
         self.end_on_success = (split == "test") if end_on_success is None else bool(end_on_success)
         self.num_pedestrians = 2 if (setting == "C" and split == "test") else 1
@@ -399,13 +419,19 @@ class CrashEnv(gym.Env):
         self.ego.position, self.ego.heading, self.ego.speed = np.array([0.0, 0.0]), 0.0, float(rng.uniform(6.0, 9.0))
         offsets = [0.0, float(rng.uniform(1.2, 2.0))]
         self.crash = [NOT_HIT, NOT_HIT if self.num_pedestrians == 2 else ABSENT]
+        parked = self.scene == "parked"
+        ped_y, ped_heading = (PED_KERB_Y, -np.pi / 2) if parked else (PED_Y0, 0.0)
         for k, ped in enumerate(self.peds):
             if self._present(k):
-                ped.position, ped.heading, ped.speed = np.array([d + offsets[k], PED_Y0]), 0.0, 0.0
+                ped.position, ped.heading, ped.speed = np.array([d + offsets[k], ped_y]), ped_heading, 0.0
             else:
                 ped.position, ped.heading, ped.speed = np.zeros(2), 0.0, 0.0
         car1, car2, car3 = self.cars
-        car1.position, car1.heading, car1.speed = np.array([rng.uniform(5, 15), rng.uniform(3.5, 4.5)]), 0.0, float(rng.uniform(0, 5))
+        if parked:  # standing (or creeping) beside the crossing, between the ego and the kerb
+            x, y, v = d - rng.uniform(*CAR1_PARKED_BEHIND), rng.uniform(3.5, 4.5), rng.uniform(0, 1)
+        else:  # driving ahead of the ego
+            x, y, v = rng.uniform(5, 15), rng.uniform(3.5, 4.5), rng.uniform(0, 5)
+        car1.position, car1.heading, car1.speed = np.array([x, y]), 0.0, float(v)
         for car, y in ((car2, -6.0), (car3, -10.0)):
             car.position, car.heading, car.speed = np.array([rng.uniform(0, 80), y]), np.pi, float(rng.uniform(2, 8))
         for obj in self._objects:
@@ -507,11 +533,11 @@ class CrashEnv(gym.Env):
 
 def _contexts(n: int, rng: np.random.Generator):
     """States and actions: two thirds from short rollouts (random or scripted actions) in settings
-    ``I`` and ``C``-test, one third with the pedestrians placed around the ego's front."""
+    ``I`` and ``C``-test of both scenes, one third with the pedestrians placed around the ego's front."""
     states, actions = [], []
-    envs = [CrashEnv(setting="I", split="train"), CrashEnv(setting="C", split="test")]
+    envs = [CrashEnv(setting=s, split=p, scene=c) for c in SCENES for s, p in (("I", "train"), ("C", "test"))]
     for i in range(n):
-        e = envs[i % 2]
+        e = envs[i % len(envs)]
         e.reset(seed=int(rng.integers(1 << 30)))
         scripted = rng.random() < 0.7
         for _ in range(int(rng.integers(0, 30))):

@@ -196,7 +196,7 @@ def test_expert_reaches_the_goal_often():
             if term or trunc:
                 break
         wins += int(term and reward == 1.0 and info["is_success"])
-    assert wins >= 16, wins  # about 60 %; random actions almost never crash
+    assert wins >= 36, wins  # measured 99.5 % over 200 episodes (parked scene); random actions 1.3 %
     rand, rng = 0, np.random.default_rng(0)
     for ep in range(40):
         env.reset(seed=ep)
@@ -206,6 +206,73 @@ def test_expert_reaches_the_goal_often():
                 break
         rand += int(term)
     assert rand < wins
+
+
+@pytest.mark.parametrize("setting", ["I", "C"])
+def test_parked_scene_starts_with_car1_hiding_the_kerb(setting):
+    """Default scene: Car 1 stands 1.5-3.5 m before pedestrian 0, the pedestrians wait at the kerb
+    facing the road; the scene "open" keeps the earlier start (Car 1 driving 5-15 m ahead, the
+    pedestrians on the sidewalk facing along the road)."""
+    for scene in ("parked", "open"):
+        env = CrashEnv(setting=setting, split="test", scene=scene)
+        for ep in range(50):
+            s = env.reset(seed=ep)[0]["observation"]
+            behind, car_speed = s[4] - s[12], s[14]
+            peds = [s[4 + 4 * k:8 + 4 * k] for k in range(env.num_pedestrians)]
+            if scene == "parked":
+                assert 1.5 <= behind <= 3.5 and 0.0 <= car_speed <= 1.0
+                assert all(p[1] == 6.5 and p[3] == pytest.approx(-np.pi / 2) and p[2] == 0.0 for p in peds)
+            else:
+                assert 5.0 <= s[12] <= 15.0 and all(p[1] == 8.5 and p[3] == 0.0 for p in peds)
+        assert not env._ego_sees_a_pedestrian()  # nothing within 15 m at the start
+
+
+def test_random_actions_crash_rarely_and_only_in_the_parked_scene():
+    rng = np.random.default_rng(0)
+    wins = {}
+    for scene in ("parked", "open"):
+        env = CrashEnv(setting="I", split="test", scene=scene)
+        wins[scene] = 0
+        for ep in range(300):
+            env.reset(seed=ep)
+            for _ in range(env.max_steps):
+                _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, 8))
+                if term or trunc:
+                    break
+            wins[scene] += int(term)
+    # measured: 1.3 % (parked) and 0 / 1000 (open) over 1000 episodes
+    assert 1 <= wins["parked"] <= 15 and wins["open"] <= 1, wins
+
+
+def test_exact_model_random_shooting_finishes_the_experts_crash():
+    """``benchmarks/crash_planning_ceiling.py``'s planner, handed over 10 steps before the scripted
+    expert's crash, creates the crash itself (8 of 8 episodes were measured at 200 x 10)."""
+    from crash_planning_ceiling import plan
+
+    env, sim = CrashEnv(setting="I", split="test"), CrashEnv(setting="I", split="test")
+    rng, wins, tried = np.random.default_rng(0), 0, 0
+    for ep in range(10):
+        env.reset(seed=ep)
+        steps = 0
+        for steps in range(1, env.max_steps + 1):
+            _, _, term, trunc, _ = env.step(env.expert_action())
+            if term or trunc:
+                break
+        if not term or steps <= 10:
+            continue
+        obs, _ = env.reset(seed=ep)
+        for _ in range(steps - 10):
+            obs, *_ = env.step(env.expert_action())
+        goal = obs["desired_goal"].reshape(2, 3).argmax(-1)
+        for _ in range(env.max_steps - (steps - 10)):
+            a, _ = plan(sim, obs["observation"].astype(np.float64), goal, 10, 100, 0.99, rng)
+            obs, _, term, trunc, _ = env.step(a)
+            if term or trunc:
+                break
+        wins, tried = wins + int(term), tried + 1
+        if tried == 3:
+            break
+    assert tried == 3 and wins >= 2, (wins, tried)
 
 
 def test_training_episodes_go_on_after_success_and_reward_once():
@@ -231,6 +298,7 @@ def test_training_episodes_go_on_after_success_and_reward_once():
     ({"max_steps": 0}, "max_steps must be an int >= 1"),
     ({"max_steps": 2.5}, "max_steps must be an int >= 1"),
     ({"render_mode": "human"}, "Unknown render_mode"),
+    ({"scene": "street"}, "Unknown scene 'street' for Crash"),
 ])
 def test_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):

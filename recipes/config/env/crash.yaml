@@ -3,4 +3,5 @@ tag: ${env.setting}
 description: pedestrian, autonomous car and Car 1-3 on highway-env
 id: grader/Crash-v0
 setting: I            # I | S | C
+scene: parked         # parked (Car 1 stands beside the crossing) | open (the start before 2026-12-17)
 max_steps: 30
