@@ -460,11 +460,19 @@ def run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
     rb_hook = ReplayBufferTrainer(buffer, batch_size=cfg.model.batch_size)
     rb_hook.register(trainer)  # extend / sample hooks, and the buffer is part of the trainer's state
 
+    normalize = bool(cfg.model.get("normalize", False)) and hasattr(world_model, "set_normalization") and any(
+        not nd.is_categorical for nd in world_model.layout.state + world_model.layout.action)
+
     def schedule_epochs():
         # "epochs" passes over the buffer after each batch, capped (the Trainer reads this attribute
         # at the start of every optimisation phase).
         steps = math.ceil(cfg.model.epochs * len(buffer) / cfg.model.batch_size)
         trainer.optim_steps_per_batch = max(1, min(cfg.model.max_optim_steps, steps))
+        if normalize and len(buffer) >= 2:
+            # continuous nodes: input and residual-output statistics of the whole buffer, refreshed
+            # before every fit as data arrive (model.normalize; README "Crash")
+            data = buffer[:len(buffer)]
+            world_model.set_normalization(data["observation"], data["action"], data["next", "observation"])
 
     trainer.register_op("pre_optim_steps", schedule_epochs)
 

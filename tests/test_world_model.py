@@ -408,3 +408,94 @@ def test_no_gradient_path_equals_the_autograd_path_on_mixed_layouts():
         moved = model.forward_params(obs2, act)
     assert torch.equal(moved[:, 0], without[:, 0]) and torch.equal(moved[:, 1], without[:, 1])
     assert not torch.allclose(moved[:, 3], without[:, 3])
+
+
+def _offset_system(n, seed=0):
+    """x' = x + 0.3 u (2-d position in the hundreds of metres), flag' = flag: a Crash-like scale."""
+    layout = NodeLayout([Node("pos", 2, "continuous"), Node("flag", 3)], [Node("force", 2, "continuous")])
+    g = torch.Generator().manual_seed(seed)
+    pos = 300.0 + 100.0 * torch.randn(n, 2, generator=g)
+    flag = torch.eye(3)[torch.randint(3, (n,), generator=g)]
+    act = torch.rand(n, 2, generator=g) * 2 - 1
+    obs = torch.cat([pos, flag], -1)
+    nxt = torch.cat([pos + 0.3 * act, flag], -1)
+    return layout, TensorDict({"observation": obs, "action": act, ("next", "observation"): nxt}, [n])
+
+
+def test_normalization_is_identity_until_set_and_skips_categorical_layouts(chem):
+    layout, data = _offset_system(64)
+    torch.manual_seed(0)
+    model = CausalWorldModel(layout, CausalGraph.full(layout), hidden_size=8)
+    before = model.forward_params(data["observation"], data["action"])
+    assert not bool(model.normalized)
+    model.set_normalization(data["observation"], data["action"], data["next", "observation"])
+    after = model.forward_params(data["observation"], data["action"])
+    assert bool(model.normalized) and not torch.allclose(before[:, 0], after[:, 0])
+    # a categorical-only layout has nothing to normalize: the model stays exactly as it was
+    cat_model = CausalWorldModel(chem.node_layout, chem.true_graph, hidden_size=8)
+    obs, act = random_batch(chem.node_layout, 16)
+    ref = cat_model.forward_params(obs, act)
+    cat_model.set_normalization(obs, act, obs)
+    assert not bool(cat_model.normalized) and torch.equal(cat_model.forward_params(obs, act), ref)
+
+
+def test_normalization_predicts_a_scaled_residual_on_the_own_value():
+    layout, data = _offset_system(256)
+    obs, act, nxt = data["observation"], data["action"], data["next", "observation"]
+    adj = CausalGraph.full(layout).adjacency.clone()
+    model = CausalWorldModel(layout, CausalGraph(layout, adj), hidden_size=8)
+    model.set_normalization(obs, act, nxt)
+    with torch.no_grad():
+        model.dec_weight.zero_()
+        model.dec_bias.zero_()
+    params = model.forward_params(obs, act)
+    delta_std = (nxt[:, :2] - obs[:, :2]).std(0)
+    assert torch.allclose(params[:, 0, :2], obs[:, :2])  # raw 0: the mean is the current value
+    assert torch.allclose(params[:, 0, 2:4], delta_std.log().expand(256, 2))
+    assert torch.allclose(model.in_scale_obs[:2], 1 / obs[:, :2].std(0)) and model.in_scale_obs[2:].eq(1).all()
+    adj[0, 0] = False  # pos no longer reads its own value: no residual on it
+    model.graph.update_(adj)
+    assert torch.allclose(model.forward_params(obs, act)[:, 0, :2], torch.zeros(256, 2))
+
+
+def test_normalized_model_learns_large_offset_dynamics_the_raw_one_does_not():
+    layout, train = _offset_system(2048, seed=0)
+    _, test = _offset_system(512, seed=1)
+    errors = {}
+    for normalize in (False, True):
+        torch.manual_seed(0)
+        model = CausalWorldModel(layout, CausalGraph.full(layout), hidden_size=16)
+        if normalize:
+            model.set_normalization(train["observation"], train["action"], train["next", "observation"])
+        loss_fn, opt = CausalWorldModelLoss(model), torch.optim.Adam(model.parameters(), lr=1e-3)
+        gen = torch.Generator().manual_seed(0)
+        for _ in range(300):
+            batch = train[torch.randint(2048, (256,), generator=gen)]
+            out = loss_fn(batch)
+            opt.zero_grad()
+            (out["loss_gaussian"] + out["loss_categorical"]).backward()
+            opt.step()
+        with torch.no_grad():
+            pred = model.predict(test["observation"], test["action"])
+        errors[normalize] = float((pred[:, :2] - test["next", "observation"][:, :2]).pow(2).mean().sqrt())
+    # the position moves by at most 0.3 per step; measured RMSE 0.002 (normalized) vs 319 (raw)
+    assert errors[True] < 0.1 and errors[False] > 10 * errors[True], errors
+
+
+def test_normalization_state_dict_round_trip_and_bad_input():
+    layout, data = _offset_system(64)
+    model = CausalWorldModel(layout, CausalGraph.full(layout), hidden_size=8)
+    model.set_normalization(data["observation"], data["action"], data["next", "observation"])
+    other = CausalWorldModel(layout, CausalGraph.full(layout), hidden_size=8)
+    other.load_state_dict(model.state_dict())
+    assert bool(other.normalized) and torch.equal(
+        other.forward_params(data["observation"], data["action"]), model.forward_params(data["observation"], data["action"]))
+    # a state dict from before normalization existed loads as an unnormalized model
+    old = {k: v for k, v in model.state_dict().items() if k not in CausalWorldModel._NORMALIZATION}
+    fresh = CausalWorldModel(layout, CausalGraph.full(layout), hidden_size=8)
+    fresh.load_state_dict(old)
+    assert not bool(fresh.normalized)
+    with pytest.raises(ValueError, match=r"observation must be \[B, 5\]"):
+        model.set_normalization(data["observation"][:, :4], data["action"], data["next", "observation"])
+    with pytest.raises(ValueError, match="at least 2 transitions"):
+        model.set_normalization(data["observation"][:1], data["action"][:1], data["next", "observation"][:1])
