@@ -350,3 +350,39 @@ def test_shared_source_columns_give_the_per_pair_result():
     alone = _pvalues(data, layout, conditioning="all", chunk_size=1)
     assert torch.allclose(alone, every, rtol=1e-3, atol=1e-7), (alone, every)
     assert torch.equal(alone < ETA, every < ETA)
+
+
+def _rare_hit_data(n, hits, seed=0):
+    """A continuous position x, an action, and a categorical ``hit`` that turns on only where
+    x > threshold, set so that ``hits`` samples are events; ``noise`` is an unrelated constant."""
+    layout = NodeLayout([Node("x", 1, "continuous"), Node("hit", 2), Node("noise", 2)], [Node("a", 1, "continuous")])
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, 1, generator=g)
+    a = torch.rand(n, 1, generator=g) * 2 - 1
+    order = x[:, 0].argsort(descending=True)
+    nxt_hit = torch.zeros(n, dtype=torch.long)
+    nxt_hit[order[:hits]] = 1
+    oh = lambda v: torch.nn.functional.one_hot(v, 2).float()
+    zeros = torch.zeros(n, dtype=torch.long)
+    obs = torch.cat([x, oh(zeros), oh(zeros)], -1)
+    nxt = torch.cat([(x + 0.1 * a).clamp(0, 1), oh(nxt_hit), oh(zeros)], -1)
+    return layout, TensorDict({"observation": obs, "action": a, ("next", "observation"): nxt}, [n])
+
+
+def test_rare_events_of_a_categorical_target_keep_its_edges_in_mixed_layouts():
+    from torchrl_grader.discovery import rare_event_edges
+
+    layout, data = _rare_hit_data(2000, hits=8)
+    plain = discover(data, layout, conditioning="all")
+    kept = discover(data, layout, conditioning="all", min_informative=50)
+    hit = layout.state_names.index("hit")
+    assert not plain.adjacency[0, hit]  # 8 events: the regression test cannot show x -> hit
+    # with the rule: every varying source (x, a) -> hit; constant ones (hit, noise) are not added
+    assert kept.parents("hit") == ["x", "a"]
+    # continuous targets and the other edges are as without the rule
+    assert torch.equal(kept.adjacency[:, [0, 2]], plain.adjacency[:, [0, 2]])
+    assert torch.equal(rare_event_edges(data, layout, 50)[:, hit], torch.tensor([True, False, False, True]))
+    # enough events: the rule no longer applies, and the test finds x -> hit itself
+    layout, many = _rare_hit_data(2000, hits=200)
+    assert not rare_event_edges(many, layout, 50).any()
+    assert discover(many, layout, conditioning="all", min_informative=50).adjacency[0, hit]

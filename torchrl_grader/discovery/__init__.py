@@ -13,7 +13,7 @@ from .regression import CONDITIONING, conditioning_sets, regression_pvalues
 
 __all__ = ["discover", "independence_pvalues", "categorical_pvalues", "regression_pvalues", "conditioning_sets",
            "TESTS", "STATISTICS", "CATEGORICAL_PAIRS", "DEFAULT_TEST", "CONDITIONING", "interaction_parents",
-           "screen_state_parents", "informative_counts", "refine_edges", "REFINE_Z_FEATURES"]
+           "screen_state_parents", "informative_counts", "refine_edges", "REFINE_Z_FEATURES", "rare_event_edges"]
 
 
 CATEGORICAL_PAIRS = ("chi2", "regression")
@@ -224,7 +224,12 @@ def discover(
             usually gives, :func:`~torchrl_grader.discovery.independence.informative_counts`): a
             rare event, e.g. a door that has opened twice, whose causes no test can show yet.
             Targets without any event keep the usual rule. 0 (default) drops every edge without
-            significant dependence (the paper's rule).
+            significant dependence (the paper's rule). In a layout with continuous nodes the rule
+            applies to the categorical targets, with events counted given the target's own current
+            value only (samples whose next value is not the most common one after that value), and
+            keeps the target's edges from every source that varies in the data: Crash's collision
+            node changes only when a pedestrian is hit (about 1 % of the transitions early on), too
+            rarely for the regression test to find any of its five parents (README, "Environments").
         refine (bool): after the first-level test, test every kept edge ``u -> v`` again with the
             regression test, given the *other kept parents* of ``v`` (a second, PC-style level,
             :func:`refine_edges`), and drop it unless it is still dependent. If the first level
@@ -281,7 +286,9 @@ def discover(
                             bandwidth=bandwidth, generator=generator, block_features=block_features)
     if not isinstance(min_informative, int) or isinstance(min_informative, bool) or min_informative < 0:
         raise ValueError(f"min_informative must be an int >= 0, got {min_informative!r}.")
-    if screening or min_informative or interactions:
+    if min_informative and not (screening or interactions) and not layout.all_categorical:
+        keep = keep | rare_event_edges(data, layout, min_informative)
+    elif screening or min_informative or interactions:
         if not layout.all_categorical or test != "conditional":
             raise ValueError("screening, min_informative and interactions need an all-categorical layout and "
                              "test='conditional'.")
@@ -304,3 +311,48 @@ def discover(
     # Instances of a tied node type share their mechanism: each gets the union of their parent
     # sets (an object absent from the data, e.g. a second door, inherits the first one's).
     return graph.tied() if layout.tied else graph
+
+
+def rare_event_edges(data: TensorDictBase, layout: NodeLayout, min_events: int) -> torch.Tensor:
+    """Edges ``[M + N, M]`` that ``min_informative`` keeps in a layout with continuous nodes: for
+    every categorical target with at least one but fewer than ``min_events`` *events* (samples
+    whose next value differs from the most common next value after the same current value), an
+    edge from every source whose value varies in ``data``; nothing for continuous targets.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_grader import Node, NodeLayout
+        >>> layout = NodeLayout([Node("x", 1, "continuous"), Node("hit", 2)], [Node("a", 1, "continuous")])
+        >>> x = torch.linspace(0, 1, 100)[:, None]
+        >>> hit = torch.zeros(100, dtype=torch.long)
+        >>> nxt_hit = (x[:, 0] > 0.97).long()  # 3 events
+        >>> onehot = lambda v: torch.nn.functional.one_hot(v, 2).float()
+        >>> data = TensorDict({"observation": torch.cat([x, onehot(hit)], -1), "action": x,
+        ...                    ("next", "observation"): torch.cat([x, onehot(nxt_hit)], -1)}, [100])
+        >>> rare_event_edges(data, layout, 10)[:, 1].tolist()  # hit's column; hit itself is constant
+        [True, False, True]
+    """
+    obs, act, nxt = (data.get(k).reshape(-1, data.get(k).shape[-1]) for k in ("observation", "action", ("next", "observation")))
+    m = layout.num_state
+    varies = []
+    for flat, nodes in ((obs, layout.state), (act, layout.action)):
+        start = 0
+        for nd in nodes:
+            block = flat[:, start:start + nd.size]
+            varies.append(bool((block != block[:1]).any()))
+            start += nd.size
+    varies = torch.tensor(varies, dtype=torch.bool)
+    keep = torch.zeros(m + layout.num_action, m, dtype=torch.bool)
+    start = 0
+    for j, nd in enumerate(layout.state):
+        if nd.is_categorical:
+            k = nd.size
+            cur = obs[:, start:start + k].argmax(-1)
+            new = nxt[:, start:start + k].argmax(-1)
+            counts = torch.bincount(cur * k + new, minlength=k * k).view(k, k)
+            events = int((counts.sum(-1) - counts.amax(-1)).sum())
+            if 0 < events < min_events:
+                keep[:, j] = varies
+        start += nd.size
+    return keep

@@ -31,3 +31,8 @@ discovery:
   # the calibration scenario (0 of 2240 null pairs at n = 400, power 93 %).
   conditioning: all
   refine: true
+  # The collision node changes only when a pedestrian is hit: too rarely for the regression test,
+  # which on 2000 transitions with ~1 % hits found none of its 5 parents (SHD 26, crash0 reading only
+  # itself). While a window holds fewer than 100 hits (with window 2000, i.e. <= 67 episodes of one
+  # hit each: always), crash0/crash1 keep an edge from every source that varies (README, "Environments").
+  min_informative: 100
