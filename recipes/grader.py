@@ -65,7 +65,7 @@ from torchrl_grader.modules.baselines import (
     SoftMaskWorldModel,
 )
 from torchrl_grader.record import MultiLogger
-from torchrl_grader.trainers import EvaluationHook, FiniteLossGuard, RunCheckpoint, evaluate_success
+from torchrl_grader.trainers import EvaluationHook, EventReplayHook, FiniteLossGuard, RunCheckpoint, evaluate_success
 from torchrl_grader.trainers.checkpoint import TrainerCheckpointer
 
 log = logging.getLogger("grader")
@@ -459,6 +459,10 @@ def run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
     )
     rb_hook = ReplayBufferTrainer(buffer, batch_size=cfg.model.batch_size)
     rb_hook.register(trainer)  # extend / sample hooks, and the buffer is part of the trainer's state
+    event_replay = int(cfg.model.get("event_replay", 0) or 0)
+    if event_replay:
+        # rare goal events appended to every fitting batch (not the paper's; README "Crash")
+        EventReplayHook(buffer, world_model.layout, planner.env.goal_nodes, per_batch=event_replay).register(trainer)
 
     normalize = bool(cfg.model.get("normalize", False)) and hasattr(world_model, "set_normalization") and any(
         not nd.is_categorical for nd in world_model.layout.state + world_model.layout.action)

@@ -140,3 +140,13 @@ def test_tiny_run_on_crash_discovers_a_mixed_graph(tmp_path):
     true = json.loads((tmp_path / "true_graph.json").read_text())
     assert graph != true and 0 < summary["shd"]  # estimated from 60 transitions, not copied
     assert summary["recall"] > 0
+
+
+def test_event_replay_adds_the_goal_events_to_the_fitting_batches(tmp_path):
+    """model.event_replay=k registers EventReplayHook: on Chemistry every colour change of a goal
+    node is an event, so the buffer's event count is logged and grows."""
+    out = load_recipe().train(config([*TINY, "model.event_replay=4", "logger.wandb=false", f"run_dir={tmp_path}"]))
+    assert out["config"]["model"]["event_replay"] == 4
+    rows = (tmp_path / "csv" / "scalars" / "event_transitions.csv").read_text().split()
+    counts = [float(r.split(",")[1]) for r in rows]
+    assert counts[-1] > counts[0] > 0

@@ -1,9 +1,11 @@
 from .checkpoint import CheckpointError, FiniteLossGuard, NonFiniteLossError, RunCheckpoint
 from .evaluation import EvaluationHook, evaluate_success
+from .event_replay import EventReplayHook
 from .hooks import CausalDiscoveryHook
 
 __all__ = [
     "CausalDiscoveryHook",
+    "EventReplayHook",
     "EvaluationHook",
     "evaluate_success",
     "RunCheckpoint",
