@@ -125,6 +125,9 @@ def test_conditioning_and_refine_defaults_and_the_crash_preset():
     assert crash.conditioning == "all" and crash.refine is True
     assert config(["+experiment=crash", "discovery.conditioning=target"]).discovery.conditioning == "target"
     assert config([]).discovery.conditioning == "target" and config([]).discovery.refine is False
+    preset = config(["+experiment=crash"])
+    assert preset.model.event_replay == 16 and preset.planner.reward == "expected_dense"
+    assert config([]).model.event_replay == 0 and config([]).planner.reward == "dense"
 
 
 def test_tiny_run_on_crash_discovers_a_mixed_graph(tmp_path):
@@ -142,7 +145,7 @@ def test_tiny_run_on_crash_discovers_a_mixed_graph(tmp_path):
     assert summary["recall"] > 0
 
 
-def test_event_replay_adds_the_goal_events_to_the_fitting_batches(tmp_path):
+def test_event_replay_adds_the_goal_events_to_the_fitting_batches_and_retest(tmp_path):
     """model.event_replay=k registers EventReplayHook: on Chemistry every colour change of a goal
     node is an event, so the buffer's event count is logged and grows."""
     out = load_recipe().train(config([*TINY, "model.event_replay=4", "logger.wandb=false", f"run_dir={tmp_path}"]))
@@ -150,3 +153,16 @@ def test_event_replay_adds_the_goal_events_to_the_fitting_batches(tmp_path):
     rows = (tmp_path / "csv" / "scalars" / "event_transitions.csv").read_text().split()
     counts = [float(r.split(",")[1]) for r in rows]
     assert counts[-1] > counts[0] > 0
+
+    # recipes/retest.py on that run: same seed -> same episodes and success; the saved model is
+    # what is tested (a run folder without model.pt is refused)
+    retest = _load("retest")
+    a, b = retest.retest(tmp_path, 3), retest.retest(tmp_path, 3)
+    assert a["success_rate"] == b["success_rate"] and a["episode_length"] == b["episode_length"]
+    assert a["episodes"] == 3 and a["seed"] == 10_000 and 0.0 <= a["success_rate"] <= 1.0
+    with pytest.raises(ValueError, match="reward"):
+        retest.retest(tmp_path, 2, reward="nope")
+    (tmp_path / "model.pt").unlink()
+    with pytest.raises(FileNotFoundError, match="model.pt"):
+        retest.retest(tmp_path, 2)
+

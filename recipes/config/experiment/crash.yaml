@@ -10,12 +10,19 @@ model:
   lr: 0.0001
   buffer_size: 10000
   epochs: 10
+  # Not the paper's: the transitions where a pedestrian was hit are appended (16 per batch) to
+  # every fitting batch (EventReplayHook), and the planner reads the predicted hit probability
+  # (planner.reward below). Oracle-graph Crash-I, hidden 32, seed 0, 200 episodes, final models
+  # re-tested on the same 30 test episodes: 1 / 30 without either (3 hits in the buffer after
+  # 200 episodes), 11 / 30 with both (45 hits); README "Environments", Crash.
+  event_replay: 16
 planner:
   kind: random_shooting
   horizon: 20
   num_candidates: 1000
   gamma: 0.99
   epsilon: 0.5
+  reward: expected_dense   # the mean predicted probability of the goal nodes' desired values (not flat before a hit is foreseen)
 discovery:
   # Discovery reads the 2000 most recent transitions, not the whole 10000-transition buffer: on
   # Crash data more transitions made the graph worse (SHD with conditioning=all + refine at 512 / 256 features, one data

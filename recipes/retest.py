@@ -1,0 +1,81 @@
+"""Re-test a finished run's final world model on fresh test episodes, optionally with another planner reward.
+
+    python recipes/retest.py runs/crash_er/I_true_er16_eps0.5_s0 --episodes 30
+    python recipes/retest.py RUN_A RUN_B --episodes 30        # several runs on the same episodes
+
+Loads each run's ``config.yaml`` and ``model.pt`` (written by ``recipes/grader.py``), builds the
+test env with seed ``--seed`` (default: the run's seed + 10000, where the run's own periodic and
+final tests start) and the run's planner, and prints the success rate over ``--episodes``
+greedy episodes. Unlike the run's final test, which continues the test env after the periodic
+tests, every run given here is tested on the same episodes, so two runs' models (e.g. two
+variants of one seed) are compared on identical start states. ``--reward`` overrides the
+planner's imagined reward (``planner.reward``).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import pathlib
+
+import torch
+from omegaconf import OmegaConf
+
+from torchrl_grader import CausalGraph, CausalModelEnv
+from torchrl_grader.envs.model_based import REWARD_TYPES
+from torchrl_grader.trainers import evaluate_success
+
+ROOT = pathlib.Path(__file__).resolve().parent
+
+
+def _recipe():
+    spec = importlib.util.spec_from_file_location("grader_recipe", ROOT / "grader.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def retest(run_dir, episodes: int, *, seed: int | None = None, reward: str | None = None) -> dict:
+    """Success of ``run_dir``'s final model over ``episodes`` test episodes (see the module docstring)."""
+    run_dir = pathlib.Path(run_dir)
+    for name in ("config.yaml", "model.pt"):
+        if not (run_dir / name).exists():
+            raise FileNotFoundError(f"{run_dir / name} not found: retest needs a finished run of recipes/grader.py.")
+    if reward is not None and reward not in REWARD_TYPES:
+        raise ValueError(f"reward={reward!r} is not one of {REWARD_TYPES}.")
+    rec = _recipe()
+    cfg = OmegaConf.load(run_dir / "config.yaml")
+    if reward is not None:
+        cfg.planner.reward = reward
+    seed = cfg.seed + 10_000 if seed is None else seed
+    rec.seed_everything(seed)
+    saved = torch.load(run_dir / "model.pt", weights_only=False)
+    probe = rec.make_env(cfg, "train", None, cfg.seed)
+    base = probe.unwrapped if hasattr(probe, "unwrapped") else probe._env.unwrapped
+    layout, goal_nodes = base.node_layout, getattr(base, "goal_nodes", None)
+    probe.close()
+    graph = CausalGraph(layout, torch.as_tensor(saved["graph"]).bool())
+    env = rec.make_env(cfg, "test", graph, seed)
+    model = rec.build_world_model(cfg, layout, graph)
+    model.load_state_dict(saved["world_model"])
+    model_env = CausalModelEnv(model, action_spec=env.action_spec, goal_nodes=goal_nodes,
+                               reward_type=cfg.planner.reward)
+    out = evaluate_success(env, rec.build_planner(cfg, model_env), episodes, max_steps=cfg.env.max_steps)
+    env.close()
+    return {"run": str(run_dir), "reward": cfg.planner.reward, "episodes": episodes, "seed": seed, **out}
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="+")
+    p.add_argument("--episodes", type=int, default=30)
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--reward", default=None, choices=REWARD_TYPES)
+    args = p.parse_args()
+    for run in args.runs:
+        r = retest(run, args.episodes, seed=args.seed, reward=args.reward)
+        print(f"{r['run']}: success {r['success_rate']:.3f} over {r['episodes']} test episodes "
+              f"(seed {r['seed']}, planner reward {r['reward']})", flush=True)
+
+
+if __name__ == "__main__":
+    main()
