@@ -14,8 +14,8 @@ planner's imagined reward (``planner.reward``).
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import pathlib
+import sys
 
 import torch
 from omegaconf import OmegaConf
@@ -24,14 +24,8 @@ from torchrl_grader import CausalGraph, CausalModelEnv
 from torchrl_grader.envs.model_based import REWARD_TYPES
 from torchrl_grader.trainers import evaluate_success
 
-ROOT = pathlib.Path(__file__).resolve().parent
-
-
-def _recipe():
-    spec = importlib.util.spec_from_file_location("grader_recipe", ROOT / "grader.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from model_errors import _recipe  # noqa: E402  (loads recipes/grader.py as a module)
 
 
 def retest(run_dir, episodes: int, *, seed: int | None = None, reward: str | None = None) -> dict:
