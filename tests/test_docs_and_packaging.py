@@ -26,6 +26,7 @@ MODULES = [
     "torchrl_grader.envs.exploration",
     "torchrl_grader.envs.transforms",
     "torchrl_grader.trainers.hooks",
+    "torchrl_grader.trainers.event_replay",
     "torchrl_grader.trainers.checkpoint",
     "torchrl_grader.trainers.evaluation",
     "torchrl_grader.record",
