@@ -65,7 +65,7 @@ from torchrl_grader.modules.baselines import (
     SoftMaskWorldModel,
 )
 from torchrl_grader.record import MultiLogger
-from torchrl_grader.trainers import EvaluationHook, EventReplayHook, FiniteLossGuard, RunCheckpoint, evaluate_success
+from torchrl_grader.trainers import EvaluationHook, EventReplayHook, FiniteLossGuard, HardExampleReplayHook, RunCheckpoint, evaluate_success
 from torchrl_grader.trainers.checkpoint import TrainerCheckpointer
 
 log = logging.getLogger("grader")
@@ -437,7 +437,8 @@ def run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
         last = f"the last good checkpoint is {checkpoint.path}" if checkpoint.exists() else "no checkpoint was saved yet"
         return f"The batch, the losses and the model are in {path}; {last}."
 
-    loss_module = FiniteLossGuard(CausalWorldModelLoss(world_model), on_failure=on_nonfinite)
+    model_loss = CausalWorldModelLoss(world_model)
+    loss_module = FiniteLossGuard(model_loss, on_failure=on_nonfinite)
     optimizer = torch.optim.Adam(world_model.param_groups(cfg.model.lr))
     policy = EpsilonGreedyPlanner(planner, eps=cfg.planner.epsilon)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.model.buffer_size), batch_size=cfg.model.batch_size)
@@ -463,6 +464,11 @@ def run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
     if event_replay:
         # rare goal events appended to every fitting batch (not the paper's; README "Crash")
         EventReplayHook(buffer, world_model.layout, planner.env.goal_nodes, per_batch=event_replay).register(trainer)
+    hard_replay = int(cfg.model.get("hard_replay", 0) or 0)
+    if hard_replay:
+        # each node's worst-fit transitions appended to every fitting batch (not the paper's; README "Crash")
+        HardExampleReplayHook(buffer, model_loss, per_batch=hard_replay,
+                              per_node=int(cfg.model.get("hard_per_node", 16))).register(trainer)
 
     normalize = bool(cfg.model.get("normalize", False)) and hasattr(world_model, "set_normalization") and any(
         not nd.is_categorical for nd in world_model.layout.state + world_model.layout.action)

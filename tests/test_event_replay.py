@@ -1,11 +1,11 @@
-"""EventReplayHook: rare goal events appended to every model-fitting batch."""
+"""EventReplayHook and HardExampleReplayHook: rare goal events / worst-fit transitions appended to every model-fitting batch."""
 import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_grader import CausalGraph, CausalWorldModel, CausalWorldModelLoss, Node, NodeLayout
-from torchrl_grader.trainers import EventReplayHook
+from torchrl_grader.trainers import EventReplayHook, HardExampleReplayHook
 
 LAYOUT = NodeLayout([Node("x", 1, kind="continuous"), Node("hit", 2)], [Node("a", 1, kind="continuous")])
 
@@ -58,6 +58,22 @@ def test_event_index_follows_the_circular_storage():
     assert hook.num_events == 0
 
 
+def fit(model, rb, steps, hook=None, refresh_every=None, lr=3e-3):
+    loss_fn = CausalWorldModelLoss(model)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    for step in range(steps):
+        if hook is not None and refresh_every and step % refresh_every == 0:
+            hook.refresh()
+        batch = rb.sample()
+        if hook is not None:
+            batch = hook(batch)
+        losses = loss_fn(batch)
+        opt.zero_grad()
+        sum(v for k, v in losses.items() if k.startswith("loss_")).backward()
+        opt.step()
+    return model
+
+
 def test_replayed_events_make_the_model_predict_a_rare_event():
     """4000 transitions with a handful of events: a model fitted on uniform batches predicts 'no hit'
     on the event contexts, the same model fitted with the events replayed predicts the hit there."""
@@ -103,3 +119,86 @@ def test_bad_arguments(kwargs, match):
         EventReplayHook(rb, LAYOUT, nodes, **kwargs)
     with pytest.raises(TypeError, match="NodeLayout"):
         EventReplayHook(rb, "layout", ["hit"])
+
+
+def test_hard_example_pool_holds_each_nodes_worst_fit_transitions():
+    """per_node=1 after a short fit: the pool is the x-jump (worst for x) and the hit (worst for
+    'hit'), found by their loss alone; the appended transitions come from the pool only."""
+    data = transitions(600, threshold=5.0)
+    data["next", "observation"][5, 0] = 3.0  # x jumps (x' = x elsewhere)
+    data["next", "observation"][9, 1:] = torch.tensor([0.0, 1.0])  # the only hit
+    rb = buffer_of(data)
+    torch.manual_seed(0)
+    model = fit(CausalWorldModel(LAYOUT, CausalGraph.full(LAYOUT), hidden_size=16), rb, 100)
+    hook = HardExampleReplayHook(rb, CausalWorldModelLoss(model), per_batch=6, per_node=1, chunk=128)
+    hook.refresh()
+    assert hook.pool.tolist() == [5, 9]
+    out = hook(rb.sample())
+    assert out.shape == torch.Size([70])
+    assert set(out["observation"][-6:, 0].tolist()) <= {data["observation"][5, 0].item(), data["observation"][9, 0].item()}
+    assert hook.log() == {"hard_transitions": 2.0} and hook.log() is None
+    # the pool follows the model: per_node=3 keeps three per node
+    hook3 = HardExampleReplayHook(rb, CausalWorldModelLoss(model), per_node=3)
+    hook3.refresh()
+    assert {5, 9} <= set(hook3.pool.tolist()) and len(hook3.pool) <= 6
+
+
+class _Both:
+    """Both hooks in the recipe's order (event replay, then hard examples)."""
+
+    def __init__(self, *hooks):
+        self.hooks = hooks
+
+    def refresh(self):
+        for h in self.hooks:
+            h.refresh()
+
+    def __call__(self, batch):
+        for h in self.hooks:
+            batch = h(batch)
+        return batch
+
+
+def test_hard_examples_correct_the_overgeneralised_event_and_find_it_unaided():
+    """The learning data of the EventReplayHook test (hit when x + a > 1.9), 600 steps, refresh
+    every 25. Event replay alone overgeneralises: the *near misses* (1.6 < x + a <= 1.9, no hit) get
+    a high hit probability (measured 0.37). Adding the worst-fit transitions (which include those
+    near misses once the model predicts a hit there) lowers it (0.16) and keeps the events (0.82).
+    Hard examples alone, not told which node is the goal, raise the hit probability on the events
+    from 0.002 (uniform batches) to 0.48."""
+    train, test = transitions(4000, seed=0), transitions(20000, seed=1)
+    hit = test["next", "observation"][:, 2] == 1
+    near = ((test["observation"][:, 0] + test["action"][:, 0]) > 1.6) & ~hit
+    assert hit.sum() > 10 and near.sum() > 100
+    rb = buffer_of(train)
+    p = {}
+    for name in ("uniform", "hard", "event", "event+hard"):
+        torch.manual_seed(0)
+        model = CausalWorldModel(LAYOUT, CausalGraph.full(LAYOUT), hidden_size=16)
+        hooks = []
+        if "event" in name:
+            hooks.append(EventReplayHook(rb, LAYOUT, ["hit"], per_batch=16))
+        if "hard" in name:
+            hooks.append(HardExampleReplayHook(rb, CausalWorldModelLoss(model), per_batch=16, per_node=16))
+        fit(model, rb, 600, _Both(*hooks) if hooks else None, refresh_every=25)
+        with torch.no_grad():
+            prob = model.forward_params(test["observation"], test["action"])[:, 1, :2].softmax(-1)[:, 1]
+        p[name] = (float(prob[hit].mean()), float(prob[near].mean()))
+    assert p["uniform"][0] < 0.05 and p["hard"][0] > 0.2, p
+    assert p["event"][1] > 0.25 and p["event+hard"][1] < 0.7 * p["event"][1], p
+    assert p["event+hard"][0] > 0.6, p
+
+
+def test_hard_example_bad_arguments():
+    rb = buffer_of(transitions(10))
+    loss = CausalWorldModelLoss(CausalWorldModel(LAYOUT, CausalGraph.full(LAYOUT), hidden_size=4))
+    with pytest.raises(TypeError, match="CausalWorldModelLoss"):
+        HardExampleReplayHook(rb, loss.world_model)
+    for kwargs, match in ((dict(per_batch=0), "per_batch"), (dict(per_node=0), "per_node"),
+                          (dict(chunk=1.5), "chunk"), (dict(per_node=True), "per_node")):
+        with pytest.raises(ValueError, match=match):
+            HardExampleReplayHook(rb, loss, **kwargs)
+    empty = TensorDictReplayBuffer(storage=LazyTensorStorage(10), batch_size=4)
+    hook = HardExampleReplayHook(empty, loss)
+    hook.refresh()
+    assert hook.pool.numel() == 0

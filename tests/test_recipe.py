@@ -147,12 +147,17 @@ def test_tiny_run_on_crash_discovers_a_mixed_graph(tmp_path):
 
 def test_event_replay_adds_the_goal_events_to_the_fitting_batches_and_retest(tmp_path):
     """model.event_replay=k registers EventReplayHook: on Chemistry every colour change of a goal
-    node is an event, so the buffer's event count is logged and grows."""
-    out = load_recipe().train(config([*TINY, "model.event_replay=4", "logger.wandb=false", f"run_dir={tmp_path}"]))
-    assert out["config"]["model"]["event_replay"] == 4
+    node is an event, so the buffer's event count is logged and grows. model.hard_replay=k with
+    hard_per_node=2 registers HardExampleReplayHook: a pool of 1-2 transitions per state node."""
+    out = load_recipe().train(config([*TINY, "model.event_replay=4", "model.hard_replay=4", "model.hard_per_node=2",
+                                      "logger.wandb=false", f"run_dir={tmp_path}"]))
+    assert out["config"]["model"]["event_replay"] == 4 and out["config"]["model"]["hard_replay"] == 4
     rows = (tmp_path / "csv" / "scalars" / "event_transitions.csv").read_text().split()
     counts = [float(r.split(",")[1]) for r in rows]
     assert counts[-1] > counts[0] > 0
+    pools = [float(r.split(",")[1]) for r in (tmp_path / "csv" / "scalars" / "hard_transitions.csv").read_text().split()]
+    num_nodes = len(json.loads((tmp_path / "graph.json").read_text())["layout"]["state"])
+    assert pools and all(2 <= n <= 2 * num_nodes for n in pools), (pools, num_nodes)
 
     # recipes/retest.py on that run: same seed -> same episodes and success; the saved model is
     # what is tested (a run folder without model.pt is refused)

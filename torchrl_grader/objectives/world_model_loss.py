@@ -71,7 +71,9 @@ class CausalWorldModelLoss(LossModule):
         keys = (["loss_categorical"] if self._cat else []) + (["loss_gaussian"] if self._cont else [])
         return keys + (["node_accuracy"] if self._cat else [])
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def _terms(self, tensordict: TensorDictBase):
+        """Per-member, per-sample terms: ``ce`` ``[E, B, Mc]`` (or None), ``nll`` ``[E, B, Mn]`` (or
+        None), and the categorical ``logits`` and ``labels`` (or None)."""
         model = self.world_model
         obs = tensordict.get(model.in_keys[0])
         act = tensordict.get(model.in_keys[1])
@@ -81,8 +83,8 @@ class CausalWorldModelLoss(LossModule):
         e = params.shape[0]
         params = params.reshape(e, -1, *params.shape[-2:])
         target = target.reshape(-1, target.shape[-1])
-        out = TensorDict({}, batch_size=[])
         blocks = torch.split(target, [nd.size for nd in model.layout.state], dim=-1)
+        ce = nll = logits = labels = None
         if self._cat:
             idx = torch.tensor(self._cat, device=params.device)
             logits = params[:, :, idx]  # [E, B, Mc, O]
@@ -90,19 +92,57 @@ class CausalWorldModelLoss(LossModule):
             labels = torch.stack([blocks[j].argmax(-1) for j in self._cat], -1)  # [B, Mc]
             ce = nn.functional.cross_entropy(
                 logits.flatten(0, 1).transpose(1, 2), labels.repeat(e, 1), reduction="none"
-            )  # [E * B, Mc]
-            out.set("loss_categorical", ce.sum(-1).mean() * e)
-            with torch.no_grad():
-                pred = logits.softmax(-1).mean(0).argmax(-1) if e > 1 else logits[0].argmax(-1)
-                out.set("node_accuracy", (pred == labels).float().mean())
+            ).view(e, -1, len(self._cat))
         if self._cont:
-            nll = 0.0
+            terms = []
             for j in self._cont:
                 d = model.layout.state[j].size
                 mean, log_std = params[:, :, j, :d], params[:, :, j, d:2 * d].clamp(_LOG_STD_MIN, _LOG_STD_MAX)
                 z = (blocks[j] - mean) * torch.exp(-log_std)
-                nll = nll + (0.5 * z.pow(2) + log_std + 0.5 * math.log(2 * math.pi)).sum(-1)
-            out.set("loss_gaussian", nll.sum(0).mean())
+                terms.append((0.5 * z.pow(2) + log_std + 0.5 * math.log(2 * math.pi)).sum(-1))
+            nll = torch.stack(terms, -1)  # [E, B, Mn]
+        return ce, nll, logits, labels
+
+    def node_losses(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Per-transition, per-node loss ``[B, M]`` (``B``: the flattened batch; state-node order):
+        the cross-entropy of a categorical node, the Gaussian negative log-likelihood of a
+        continuous one, summed over ensemble members. The mean over ``B`` of its sum over nodes is
+        ``loss_categorical + loss_gaussian`` of :meth:`forward`; auxiliary losses are not included.
+        Used to find the transitions a model fits worst
+        (:class:`~torchrl_grader.trainers.HardExampleReplayHook`).
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from torchrl_grader import CausalGraph, CausalWorldModel, CausalWorldModelLoss, Node, NodeLayout
+            >>> layout = NodeLayout([Node("a", 3), Node("b", 1, kind="continuous")], [Node("u", 3)])
+            >>> model = CausalWorldModel(layout, CausalGraph.full(layout), hidden_size=8)
+            >>> data = TensorDict({"observation": torch.zeros(5, 4), "action": torch.zeros(5, 3),
+            ...                    ("next", "observation"): torch.zeros(5, 4)}, [5])
+            >>> CausalWorldModelLoss(model).node_losses(data).shape
+            torch.Size([5, 2])
+        """
+        ce, nll, _, _ = self._terms(tensordict)
+        b = (ce if ce is not None else nll).shape[1]
+        out = torch.zeros(b, self.world_model.layout.num_state, device=(ce if ce is not None else nll).device)
+        if ce is not None:
+            out[:, self._cat] = ce.sum(0)
+        if nll is not None:
+            out[:, self._cont] = nll.sum(0)
+        return out
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        model = self.world_model
+        ce, nll, logits, labels = self._terms(tensordict)
+        e = (ce if ce is not None else nll).shape[0]
+        out = TensorDict({}, batch_size=[])
+        if ce is not None:
+            out.set("loss_categorical", ce.sum(-1).mean() * e)
+            with torch.no_grad():
+                pred = logits.softmax(-1).mean(0).argmax(-1) if e > 1 else logits[0].argmax(-1)
+                out.set("node_accuracy", (pred == labels).float().mean())
+        if nll is not None:
+            out.set("loss_gaussian", nll.sum(-1).sum(0).mean())
         for key, value in model.auxiliary_losses(tensordict).items():
             if not key.startswith("loss_"):
                 raise ValueError(f"{type(model).__name__}.auxiliary_losses() returned {key!r}; keys must start with 'loss_'.")

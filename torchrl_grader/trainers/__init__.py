@@ -1,11 +1,12 @@
 from .checkpoint import CheckpointError, FiniteLossGuard, NonFiniteLossError, RunCheckpoint
 from .evaluation import EvaluationHook, evaluate_success
-from .event_replay import EventReplayHook
+from .event_replay import EventReplayHook, HardExampleReplayHook
 from .hooks import CausalDiscoveryHook
 
 __all__ = [
     "CausalDiscoveryHook",
     "EventReplayHook",
+    "HardExampleReplayHook",
     "EvaluationHook",
     "evaluate_success",
     "RunCheckpoint",

@@ -1,4 +1,4 @@
-"""Trainer hook that adds the replay buffer's rare goal events to every model-fitting batch."""
+"""Trainer hooks that add chosen replay-buffer transitions (rare goal events, the worst-fit ones) to every model-fitting batch."""
 from __future__ import annotations
 
 import logging
@@ -10,12 +10,56 @@ from torchrl.trainers import TrainerHookBase
 
 from ..graph import NodeLayout
 
-__all__ = ["EventReplayHook"]
+__all__ = ["EventReplayHook", "HardExampleReplayHook"]
 
 log = logging.getLogger(__name__)
 
 
-class EventReplayHook(TrainerHookBase):
+class _PoolReplayHook(TrainerHookBase):
+    """Appends ``per_batch`` transitions drawn (with replacement) from a pool of buffer positions to
+    every optimisation batch; subclasses fill the pool in :meth:`refresh`, which runs before each
+    optimisation phase. Stateless beyond the buffer (the pool is a function of it)."""
+
+    def __init__(self, replay_buffer, per_batch: int):
+        if isinstance(per_batch, bool) or not isinstance(per_batch, int) or per_batch < 1:
+            raise ValueError(f"per_batch must be an int >= 1, got {per_batch!r}.")
+        self.replay_buffer = replay_buffer
+        self.per_batch = per_batch
+        self._pool = torch.zeros(0, dtype=torch.long)
+        self._pending_log: dict[str, float] = {}
+
+    def refresh(self) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def __call__(self, batch: TensorDictBase) -> TensorDictBase:
+        if self._pool.numel() == 0:
+            return batch
+        pick = self._pool[torch.randint(self._pool.numel(), (self.per_batch,))]
+        extra = self.replay_buffer[pick]
+        keys = [k for k in batch.keys(True, True) if k in extra.keys(True, True)]
+        return torch.cat([batch.select(*keys), extra.select(*keys).to(batch.device)], 0)
+
+    def log(self, batch: TensorDictBase | None = None) -> dict[str, float] | None:
+        out, self._pending_log = self._pending_log, {}
+        return out or None
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}  # a function of the buffer (checkpointed by the replay-buffer hook)
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self._pool = torch.zeros(0, dtype=torch.long)
+
+    def register(self, trainer, name: str):
+        """Registers :meth:`refresh` before each optimisation phase and ``self`` as a
+        ``process_optim_batch`` op: register it *after* the replay-buffer hook, whose ``sample``
+        op produces the batch."""
+        trainer.register_module(name, self)
+        trainer.register_op("pre_optim_steps", self.refresh)
+        trainer.register_op("process_optim_batch", self)
+        trainer.register_op("pre_steps_log", self.log)
+
+
+class EventReplayHook(_PoolReplayHook):
     """Appends ``per_batch`` transitions in which a goal node changed value to every optimisation batch.
 
     Why: where the goal is a rare event (Crash: a pedestrian is hit in about 1 % of random-action
@@ -81,21 +125,16 @@ class EventReplayHook(TrainerHookBase):
         continuous = [n for n in nodes if not layout.state[names.index(n)].is_categorical]
         if continuous:
             raise ValueError(f"event nodes must be categorical; {continuous} are continuous.")
-        if isinstance(per_batch, bool) or not isinstance(per_batch, int) or per_batch < 1:
-            raise ValueError(f"per_batch must be an int >= 1, got {per_batch!r}.")
-        self.replay_buffer = replay_buffer
+        super().__init__(replay_buffer, per_batch)
         self.layout = layout
         self.nodes = nodes
-        self.per_batch = per_batch
         slices = layout.state_slices()
         self._slices = [slices[names.index(n)] for n in nodes]
-        self._events = torch.zeros(0, dtype=torch.long)
-        self._pending_log: dict[str, float] = {}
 
     @property
     def num_events(self) -> int:
         """Event transitions found in the buffer by the last :meth:`refresh`."""
-        return int(self._events.numel())
+        return int(self._pool.numel())
 
     def event_mask(self, observation: torch.Tensor, next_observation: torch.Tensor) -> torch.Tensor:
         """``[*batch]`` bool: the transitions in which one of the event nodes changes value."""
@@ -106,36 +145,112 @@ class EventReplayHook(TrainerHookBase):
         """Re-indexes the events of the whole buffer (storage positions)."""
         size = len(self.replay_buffer)
         if size == 0:
-            self._events = torch.zeros(0, dtype=torch.long)
+            self._pool = torch.zeros(0, dtype=torch.long)
             return
         data = self.replay_buffer[:size]
         mask = self.event_mask(data.get("observation"), data.get(("next", "observation")))
-        self._events = mask.nonzero().squeeze(-1).cpu()
-        self._pending_log = {"event_transitions": float(self._events.numel())}
-
-    def __call__(self, batch: TensorDictBase) -> TensorDictBase:
-        if self._events.numel() == 0:
-            return batch
-        pick = self._events[torch.randint(self._events.numel(), (self.per_batch,))]
-        extra = self.replay_buffer[pick]
-        keys = [k for k in batch.keys(True, True) if k in extra.keys(True, True)]
-        return torch.cat([batch.select(*keys), extra.select(*keys).to(batch.device)], 0)
-
-    def log(self, batch: TensorDictBase | None = None) -> dict[str, float] | None:
-        out, self._pending_log = self._pending_log, {}
-        return out or None
-
-    def state_dict(self) -> dict[str, Any]:
-        return {}  # a function of the buffer (checkpointed by the replay-buffer hook)
-
-    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        self._events = torch.zeros(0, dtype=torch.long)
+        self._pool = mask.nonzero().squeeze(-1).cpu()
+        self._pending_log = {"event_transitions": float(self._pool.numel())}
 
     def register(self, trainer, name: str = "event_replay"):
-        """Registers :meth:`refresh` before each optimisation phase and ``self`` as a
-        ``process_optim_batch`` op: register it *after* the replay-buffer hook, whose ``sample``
-        op produces the batch."""
-        trainer.register_module(name, self)
-        trainer.register_op("pre_optim_steps", self.refresh)
-        trainer.register_op("process_optim_batch", self)
-        trainer.register_op("pre_steps_log", self.log)
+        return super().register(trainer, name)
+
+
+class HardExampleReplayHook(_PoolReplayHook):
+    """Appends ``per_batch`` of the transitions that the world model currently fits worst, per
+    node, to every optimisation batch.
+
+    Why: in a model-based loop the planner seeks out the states where the model is wrong in its
+    favour. Measured on the oracle-graph Crash-I run with event replay (README "Crash"): in failed
+    test episodes the model gave a pedestrian 8-10 m ahead of the braking car a hit probability of
+    0.5-0.66 for the next 0.2 s step, and missed the car's braking onset by 0.65 m/s; the planner
+    walked the pedestrian into the car's view there, and the car stopped. The env's answer to such
+    a plan ("no hit", "the car brakes") is in the replay buffer after the episode, but as a few
+    transitions among thousands; uniform batches revisit them rarely. This hook finds them by
+    their loss and replays them in every batch, like :class:`EventReplayHook` does for goal
+    events (which it does not need to know about: an unpredicted hit has a large loss too). Not
+    part of the paper's GRADER; the recipe enables it with ``model.hard_replay`` (per batch; 0,
+    the default, leaves the paper's uniform batches).
+
+    Before each optimisation phase (``pre_optim_steps``) the per-node loss of every transition of
+    the buffer is computed (:meth:`CausalWorldModelLoss.node_losses`, no gradient, in chunks) and,
+    for every state node separately, the ``per_node`` transitions with the largest loss of that
+    node form the pool (their union): the losses of different nodes are on different scales (a
+    Gaussian negative log-likelihood of a nearly deterministic node can be hundreds of nats, a
+    cross-entropy a few), so a pool ranked by the total would hold only the first kind. Nodes whose
+    loss does not vary over the buffer (e.g. an object absent from every transition) add nothing.
+
+    Args:
+        replay_buffer (ReplayBuffer): the transitions (flat ``"observation"``, ``"action"``,
+            ``("next", "observation")``).
+        loss_module (CausalWorldModelLoss): the loss of the model being fitted.
+
+    Keyword Args:
+        per_batch (int): pool transitions appended to each batch (with replacement). Default 16.
+        per_node (int): worst-fit transitions kept per state node. Default 16.
+        chunk (int): transitions per no-grad forward pass when scoring the buffer. Default 4096.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> from torchrl_grader import CausalGraph, CausalWorldModel, CausalWorldModelLoss, Node, NodeLayout
+        >>> from torchrl_grader.trainers import HardExampleReplayHook
+        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
+        <torch._C.Generator object at ...>
+        >>> layout = NodeLayout([Node("x", 1, kind="continuous")], [Node("a", 1, kind="continuous")])
+        >>> model = CausalWorldModel(layout, CausalGraph.full(layout), hidden_size=8)
+        >>> obs = torch.zeros(100, 1)
+        >>> nxt = obs.clone()
+        >>> nxt[7] = 50.0  # transition 7: a jump no model fits yet
+        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), batch_size=8)
+        >>> _ = rb.extend(TensorDict({"observation": obs, "action": torch.zeros(100, 1),
+        ...                           "next": {"observation": nxt}}, [100]))
+        >>> hook = HardExampleReplayHook(rb, CausalWorldModelLoss(model), per_batch=4, per_node=1)
+        >>> hook.refresh()
+        >>> hook.pool.tolist()
+        [7]
+        >>> hook(rb.sample()).shape
+        torch.Size([12])
+    """
+
+    def __init__(self, replay_buffer, loss_module, *, per_batch: int = 16, per_node: int = 16, chunk: int = 4096):
+        from ..objectives import CausalWorldModelLoss
+
+        if not isinstance(loss_module, CausalWorldModelLoss):
+            raise TypeError(f"loss_module must be a CausalWorldModelLoss, got {type(loss_module).__name__}.")
+        for name, value in (("per_node", per_node), ("chunk", chunk)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {value!r}.")
+        super().__init__(replay_buffer, per_batch)
+        self.loss_module = loss_module
+        self.per_node = per_node
+        self.chunk = chunk
+
+    @property
+    def pool(self) -> torch.Tensor:
+        """Storage positions of the transitions chosen by the last :meth:`refresh`."""
+        return self._pool
+
+    @torch.no_grad()
+    def refresh(self) -> None:
+        """Scores every transition of the buffer and keeps each node's ``per_node`` worst."""
+        size = len(self.replay_buffer)
+        if size == 0:
+            self._pool = torch.zeros(0, dtype=torch.long)
+            return
+        device = next(self.loss_module.world_model.parameters()).device
+        keys = [*self.loss_module.in_keys]
+        losses = []
+        for start in range(0, size, self.chunk):
+            data = self.replay_buffer[start:min(size, start + self.chunk)].select(*keys).to(device)
+            losses.append(self.loss_module.node_losses(data).cpu())
+        losses = torch.cat(losses, 0)  # [size, M]
+        k = min(self.per_node, size)
+        varies = (losses.amax(0) - losses.amin(0)) > 1e-6
+        top = losses[:, varies].topk(k, dim=0).indices  # [k, M']
+        self._pool = torch.unique(top.flatten())
+        self._pending_log = {"hard_transitions": float(self._pool.numel())}
+
+    def register(self, trainer, name: str = "hard_replay"):
+        return super().register(trainer, name)

@@ -7,3 +7,5 @@ epochs: 20            # passes over the buffer after each collected batch (~ one
 max_optim_steps: 64   # cap on gradient steps per batch (see README, "Protocol")
 normalize: true       # continuous nodes: inputs standardised, outputs residual and scaled by buffer statistics (CausalWorldModel.set_normalization); no effect on categorical layouts
 event_replay: 0       # > 0: that many transitions in which a goal node changed appended to every fitting batch (EventReplayHook; not the paper's)
+hard_replay: 0        # > 0: that many of the buffer's worst-fit transitions (per node, by the model's loss) appended to every fitting batch (HardExampleReplayHook; not the paper's)
+hard_per_node: 16     # worst-fit transitions kept per state node for hard_replay
