@@ -28,8 +28,10 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from model_errors import _recipe  # noqa: E402  (loads recipes/grader.py as a module)
 
 
-def retest(run_dir, episodes: int, *, seed: int | None = None, reward: str | None = None) -> dict:
-    """Success of ``run_dir``'s final model over ``episodes`` test episodes (see the module docstring)."""
+def load_run(run_dir, *, seed: int | None = None, reward: str | None = None):
+    """A finished run's pieces, rebuilt as its final test used them: ``(cfg, test_env, model,
+    model_env, planner, layout, seed)``; ``seed`` (default: the run's seed + 10000) seeds the test
+    env and torch, ``reward`` overrides ``planner.reward``."""
     run_dir = pathlib.Path(run_dir)
     for name in ("config.yaml", "model.pt"):
         if not (run_dir / name).exists():
@@ -53,7 +55,13 @@ def retest(run_dir, episodes: int, *, seed: int | None = None, reward: str | Non
     model.load_state_dict(saved["world_model"])
     model_env = CausalModelEnv(model, action_spec=env.action_spec, goal_nodes=goal_nodes,
                                reward_type=cfg.planner.reward)
-    out = evaluate_success(env, rec.build_planner(cfg, model_env), episodes, max_steps=cfg.env.max_steps)
+    return cfg, env, model, model_env, rec.build_planner(cfg, model_env), layout, seed
+
+
+def retest(run_dir, episodes: int, *, seed: int | None = None, reward: str | None = None) -> dict:
+    """Success of ``run_dir``'s final model over ``episodes`` test episodes (see the module docstring)."""
+    cfg, env, _, _, planner, _, seed = load_run(run_dir, seed=seed, reward=reward)
+    out = evaluate_success(env, planner, episodes, max_steps=cfg.env.max_steps)
     env.close()
     return {"run": str(run_dir), "reward": cfg.planner.reward, "episodes": episodes, "seed": seed, **out}
 

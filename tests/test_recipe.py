@@ -167,6 +167,20 @@ def test_event_replay_adds_the_goal_events_to_the_fitting_batches_and_retest(tmp
     assert a["episodes"] == 3 and a["seed"] == 10_000 and 0.0 <= a["success_rate"] <= 1.0
     with pytest.raises(ValueError, match="reward"):
         retest.retest(tmp_path, 2, reward="nope")
+
+    # recipes/plan_trace.py: the same episodes step by step (lengths and successes as retest's)
+    plan_trace = _load("plan_trace")
+    node = json.loads((tmp_path / "graph.json").read_text())["layout"]["state"][0]["name"]
+    episodes = plan_trace.trace(tmp_path, 3, nodes=[node])
+    assert len(episodes) == 3
+    assert sum(len(ep["steps"]) for ep in episodes) / 3 == pytest.approx(a["episode_length"])
+    assert sum(ep["success"] for ep in episodes) / 3 == pytest.approx(a["success_rate"])
+    for ep in episodes:
+        for row in ep["steps"]:
+            assert isinstance(row["plan"], float) and 0.0 <= row["p_goal"] <= 1.0
+            assert len(row[node]) == 3 and all(isinstance(v, int) for v in row[node])  # categorical: classes
+    with pytest.raises(ValueError, match="not state nodes"):
+        plan_trace.trace(tmp_path, 1, nodes=["nope"])
     (tmp_path / "model.pt").unlink()
     with pytest.raises(FileNotFoundError, match="model.pt"):
         retest.retest(tmp_path, 2)
