@@ -1,4 +1,5 @@
 import json
+import math
 import pathlib
 import subprocess
 import sys
@@ -127,6 +128,9 @@ def test_conditioning_and_refine_defaults_and_the_crash_preset():
     assert config([]).discovery.conditioning == "target" and config([]).discovery.refine is False
     preset = config(["+experiment=crash"])
     assert preset.model.event_replay == 16 and preset.planner.reward == "expected_dense"
+    # the paper's 10 epochs per episode, uncapped (ceil(10 * 10000 / 256) = 391 steps at a full buffer)
+    assert preset.model.max_optim_steps >= math.ceil(preset.model.epochs * preset.model.buffer_size / preset.model.batch_size)
+    assert config([]).model.max_optim_steps == 64
     assert config([]).model.event_replay == 0 and config([]).planner.reward == "dense"
 
 

@@ -10,6 +10,11 @@ model:
   lr: 0.0001
   buffer_size: 10000
   epochs: 10
+  # The paper's 10 passes over the buffer after every episode, not capped (the project's default cap
+  # of 64 steps, "Protocol" in the README, is for the 2-core budget): ceil(10 * 10000 / 256) = 391
+  # steps at a full buffer, at most 235 in a 200-episode run. Oracle-graph Crash-I, hidden 32, seed 0,
+  # 200 episodes: final test 20 / 30 uncapped (max_optim_steps=256) vs 9 / 30 capped at 64.
+  max_optim_steps: 400
   # Not the paper's: the transitions where a pedestrian was hit are appended (16 per batch) to
   # every fitting batch (EventReplayHook), and the planner reads the predicted hit probability
   # (planner.reward below). Oracle-graph Crash-I, hidden 32, seed 0, 200 episodes, final models
