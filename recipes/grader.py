@@ -496,6 +496,8 @@ def run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
             conditioning=cfg.discovery.get("conditioning", "target"),
             interactions=cfg.discovery.get("interactions", False),
             refine=cfg.discovery.get("refine", False),
+            rare_events=cfg.discovery.get("rare_events", None),
+            rare_pool=cfg.discovery.get("rare_pool", "window"),
         )
         discovery.register(trainer)
 

@@ -374,7 +374,7 @@ def test_rare_events_of_a_categorical_target_keep_its_edges_in_mixed_layouts():
 
     layout, data = _rare_hit_data(2000, hits=8)
     plain = discover(data, layout, conditioning="all")
-    kept = discover(data, layout, conditioning="all", min_informative=50)
+    kept = discover(data, layout, conditioning="all", min_informative=50, rare_events="keep")
     hit = layout.state_names.index("hit")
     assert not plain.adjacency[0, hit]  # 8 events: the regression test cannot show x -> hit
     # with the rule: every varying source (x, a) -> hit; constant ones (hit, noise) are not added
@@ -385,4 +385,107 @@ def test_rare_events_of_a_categorical_target_keep_its_edges_in_mixed_layouts():
     # enough events: the rule no longer applies, and the test finds x -> hit itself
     layout, many = _rare_hit_data(2000, hits=200)
     assert not rare_event_edges(many, layout, 50).any()
-    assert discover(many, layout, conditioning="all", min_informative=50).adjacency[0, hit]
+    assert discover(many, layout, conditioning="all", min_informative=50, rare_events="keep").adjacency[0, hit]
+
+
+def test_rare_categorical_target_is_tested_with_the_small_sets():
+    # rare_events="test" (the default with continuous nodes): the rare target's column is tested
+    # given (v_t, a_t), unrefined, whatever the conditioning of the rest
+    layout, data = _rare_hit_data(2000, hits=20)
+    hit = layout.state_names.index("hit")
+    tested = discover(data, layout, conditioning="all", refine=True, min_informative=50)
+    assert tested.parents("hit") == ["x"]  # found; the action is not kept ...
+    kept = discover(data, layout, conditioning="all", refine=True, min_informative=50, rare_events="keep")
+    assert kept.parents("hit") == ["x", "a"]  # ... as it is by the rule that keeps every varying source
+    assert torch.equal(tested.adjacency[:, [0, 2]], discover(data, layout, conditioning="all", refine=True).adjacency[:, [0, 2]])
+    # above min_informative events the column gets the usual test
+    from torchrl_grader.discovery import rare_event_pvalues
+    assert torch.isnan(rare_event_pvalues(data, layout, 20)[:, hit]).all()
+    assert not torch.isnan(rare_event_pvalues(data, layout, 21)[:, hit]).any()
+    with pytest.raises(ValueError, match="rare_events"):
+        discover(data, layout, min_informative=50, rare_events="drop")
+    with pytest.raises(ValueError, match="rare_data"):
+        discover(data, layout, min_informative=50, rare_events="keep", rare_data=data)
+    with pytest.raises(ValueError, match="min_events"):
+        rare_event_pvalues(data, layout, 0)
+    cat_layout = NodeLayout([Node("x", 2)], [Node("a", 2)])
+    with pytest.raises(ValueError, match="continuous"):
+        discover(data, cat_layout, rare_events="test")
+
+
+def _rare_pool_data(n, hits, shift, seed):
+    """x causes a rare ``hit`` (the ``hits`` largest x); z and the action do not, and z's mean is ``shift``."""
+    layout = NodeLayout([Node("x", 1, "continuous"), Node("z", 1, "continuous"), Node("hit", 2)],
+                        [Node("a", 1, "continuous")])
+    g = torch.Generator().manual_seed(seed)
+    x, z, a = torch.randn(3, n, 1, generator=g)
+    z = z + shift
+    nxt_hit = torch.zeros(n, dtype=torch.long)
+    nxt_hit[x[:, 0].argsort(descending=True)[:hits]] = 1
+    oh = lambda v: torch.nn.functional.one_hot(v, 2).float()
+    zeros = torch.zeros(n, dtype=torch.long)
+    obs = torch.cat([x, z, oh(zeros)], -1)
+    nxt = torch.cat([0.9 * x, z, oh(nxt_hit)], -1)
+    return layout, TensorDict({"observation": obs, "action": a, ("next", "observation"): nxt}, [n])
+
+
+def test_rare_data_adds_power_and_stays_calibrated_under_a_shift():
+    # A window of 1000 transitions with 3 hits, older transitions (3000, 30 hits) in which the
+    # unrelated z has another mean (a change of policy). The case-control sample (every hit of
+    # both, controls from both) finds x -> hit, and z -> hit no more often than eta says;
+    # controls from the window alone would pit old hits against new non-events (z would show).
+    from torchrl_grader.discovery import rare_event_pvalues
+
+    reps, found, false_z, false_a, window_only, naive_z = 100, 0, 0, 0, 0, 0
+    mask = torch.zeros(4, 3, dtype=torch.bool)
+    mask[:, 2] = True
+    for r in range(reps):
+        layout, win = _rare_pool_data(1000, 3, shift=0.0, seed=2 * r)
+        _, old = _rare_pool_data(3000, 30, shift=1.0, seed=2 * r + 1)
+        p = rare_event_pvalues(win, layout, 100, rare_data=old, generator=r)[:, 2]
+        found += int(p[0] < 0.01)
+        false_z += int(p[1] < 0.01)
+        false_a += int(p[3] < 0.01)
+        window_only += int(rare_event_pvalues(win, layout, 100, generator=r)[0, 2] < 0.01)
+        naive = torch.cat([win, old[old["next", "observation"][:, 3] > 0.5]])  # the window + old hits only
+        naive_z += int(regression_pvalues(naive["observation"], naive["action"], naive["next", "observation"], layout,
+                                          mask=mask, generator=r)[1, 2] < 0.01)
+    assert found >= 0.9 * reps  # measured: 100 / 100
+    assert window_only <= 0.3 * reps  # 3 hits alone: little power (measured: 0 / 100)
+    assert false_z <= 0.03 * reps and false_a <= 0.03 * reps  # measured: 0 / 100 and 0 / 100
+    assert naive_z >= 0.05 * reps  # measured: 9 / 100, anti-conservative
+    # the hook passes the buffer's older transitions with rare_pool="buffer"
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+    from torchrl_grader import CausalDiscoveryHook, CausalGraph
+
+    layout, win = _rare_pool_data(1000, 3, shift=0.0, seed=0)
+    _, old = _rare_pool_data(3000, 30, shift=0.0, seed=1)
+    for pool, expected in (("window", []), ("buffer", ["x"])):
+        rb = ReplayBuffer(storage=LazyTensorStorage(5000))
+        rb.extend(old)
+        rb.extend(win)
+        graph = CausalGraph.full(layout)
+        hook = CausalDiscoveryHook(rb, graph, window=1000, min_informative=100, rare_pool=pool)
+        assert torch.equal(hook.recent()["observation"], win["observation"])
+        assert torch.equal(hook.older()["observation"], old["observation"])
+        hook.run_discovery()
+        assert graph.parents("hit") == expected
+    with pytest.raises(ValueError, match="rare_pool"):
+        CausalDiscoveryHook(rb, graph, rare_pool="all")
+    with pytest.raises(ValueError, match="rare_pool"):
+        CausalDiscoveryHook(rb, graph, rare_pool="buffer", rare_events="keep")
+
+
+def test_crash_collision_parents_found_by_the_rare_event_test():
+    # Crash (2000 transitions, 23 pedestrian hits): the preset's test (conditioning="all", refine)
+    # finds at most 2 of crash0's 5 parents; rare_events="test" finds them all, and the graph's SHD
+    # is lower than with keep-all (measured on data sets 0-3: 18 / 10 / 16 / 23 vs 34 / 28 / 34 / 39)
+    from discovery_continuous import crash_transitions
+
+    data, layout, true = crash_transitions(2000, seed=2)
+    kw = dict(conditioning="all", refine=True, min_informative=100)
+    tested, kept = discover(data, layout, **kw), discover(data, layout, rare_events="keep", **kw)
+    parents = set(true.parents("crash0"))
+    assert set(tested.parents("crash0")) == parents
+    assert not (set(discover(data, layout, conditioning="all", refine=True).parents("crash0")) >= parents)
+    assert tested.metrics(true)["shd"] + 10 <= kept.metrics(true)["shd"]

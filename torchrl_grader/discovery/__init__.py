@@ -13,10 +13,12 @@ from .regression import CONDITIONING, conditioning_sets, regression_pvalues
 
 __all__ = ["discover", "independence_pvalues", "categorical_pvalues", "regression_pvalues", "conditioning_sets",
            "TESTS", "STATISTICS", "CATEGORICAL_PAIRS", "DEFAULT_TEST", "CONDITIONING", "interaction_parents",
-           "screen_state_parents", "informative_counts", "refine_edges", "REFINE_Z_FEATURES", "rare_event_edges"]
+           "screen_state_parents", "informative_counts", "refine_edges", "REFINE_Z_FEATURES", "rare_event_edges",
+           "rare_event_pvalues", "RARE_EVENTS"]
 
 
 CATEGORICAL_PAIRS = ("chi2", "regression")
+RARE_EVENTS = ("test", "keep")
 
 # Default test: chosen by SHD measured in benchmarks/discovery_accuracy.py (see README, "Discovery"):
 # the conditional test recovers parent->child edges that only show through a co-parent's
@@ -167,6 +169,8 @@ def discover(
     block_features: int | None = None,
     interactions: bool = False,
     refine: bool = False,
+    rare_events: str | None = None,
+    rare_data: TensorDictBase | None = None,
 ) -> CausalGraph:
     """Estimates the transition causal graph from a batch of transitions.
 
@@ -240,6 +244,26 @@ def discover(
             nodes (or ``categorical_pairs="regression"``). Measured on Crash with
             ``conditioning="all"`` (README, "Discovery"): SHD 35 / 36 / 28 -> 26 / 22 / 25 on three data sets.
             Default False.
+        rare_events (str, optional): what ``min_informative`` does to a rare categorical target
+            (at least one but fewer than ``min_informative`` events) in a layout with continuous
+            nodes. ``"test"`` (the default there): its column is tested with the small conditioning
+            sets of ``conditioning="target"`` (the target's own current value and the actions) on
+            ``data`` plus the target's events in ``rare_data``, whatever ``conditioning`` is, and
+            is not refined (:func:`rare_event_pvalues`). ``"keep"``: an edge from every source that
+            varies (:func:`rare_event_edges`, the rule before 2026-12-18). All-categorical layouts
+            have only ``"keep"`` (their rule keeps edges whose chi-square strata saw too few events).
+            Why: on Crash's collision node (about 1 % hits in 2000 transitions) the leave-one-covariate-out test
+            (``conditioning="all"``) and ``refine`` find at most 2 of its 5 parents, because each
+            parent is largely redundant given the others (the car's and the pedestrian's positions and
+            velocities meet only together), while the small sets find all 5 (``car1_act``, a
+            proxy through the scripted expert, in 2 of 4 data sets, 23-25 hits each); keeping every
+            source instead took an oracle-graph run from 20 / 30 to 2 / 30 (README, "Environments").
+        rare_data (TensorDictBase, optional): more transitions (e.g. a replay buffer's older ones)
+            for the rare targets' tests: each is tested on every one of its *events* (next value not
+            the most common one after its current value) in ``data`` and ``rare_data``, plus as many
+            non-events as ``data`` holds, drawn from both (a case-control sample, which leaves the
+            target's conditional independences unchanged; :func:`rare_event_pvalues`). Only with
+            ``rare_events="test"``; the rest of the graph uses ``data`` alone.
 
     Tests. All-categorical layouts use the chi-square tests of
     :mod:`~torchrl_grader.discovery.independence` (unchanged). Any pair that involves a continuous
@@ -271,6 +295,15 @@ def discover(
     """
     if not (isinstance(eta, (int, float)) and 0.0 < float(eta) < 1.0):
         raise ValueError(f"eta must lie in (0, 1), got {eta!r}.")
+    if rare_events is None:
+        rare_events = "keep" if layout.all_categorical else "test"
+    if rare_events not in RARE_EVENTS:
+        raise ValueError(f"Unknown rare_events {rare_events!r}; expected one of {RARE_EVENTS}.")
+    if layout.all_categorical and rare_events != "keep":
+        raise ValueError("rare_events='test' needs a layout with continuous nodes; an all-categorical layout keeps the "
+                         "edges of rare chi-square strata (rare_events='keep').")
+    if rare_data is not None and rare_events != "test":
+        raise ValueError("rare_data is used only with rare_events='test'.")
     if refine and layout.all_categorical and categorical_pairs == "chi2":
         raise ValueError("refine needs the regression test: an all-categorical layout uses the chi-square "
                          "test unless categorical_pairs='regression' (screening is its order-1 step).")
@@ -287,7 +320,13 @@ def discover(
     if not isinstance(min_informative, int) or isinstance(min_informative, bool) or min_informative < 0:
         raise ValueError(f"min_informative must be an int >= 0, got {min_informative!r}.")
     if min_informative and not (screening or interactions) and not layout.all_categorical:
-        keep = keep | rare_event_edges(data, layout, min_informative)
+        if rare_events == "keep":
+            keep = keep | rare_event_edges(data, layout, min_informative)
+        else:
+            rare_p = rare_event_pvalues(data, layout, min_informative, rare_data=rare_data, num_features=num_features,
+                                        ridge=ridge, bandwidth=bandwidth, generator=generator)
+            rare_cols = torch.isfinite(rare_p).all(0)
+            keep[:, rare_cols] = rare_p[:, rare_cols] < eta
     elif screening or min_informative or interactions:
         if not layout.all_categorical or test != "conditional":
             raise ValueError("screening, min_informative and interactions need an all-categorical layout and "
@@ -356,3 +395,102 @@ def rare_event_edges(data: TensorDictBase, layout: NodeLayout, min_events: int) 
                 keep[:, j] = varies
         start += nd.size
     return keep
+
+
+def _flat(data: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    return tuple(data.get(k).reshape(-1, data.get(k).shape[-1]).cpu()
+                 for k in ("observation", "action", ("next", "observation")))
+
+
+def _event_rows(obs: torch.Tensor, nxt: torch.Tensor, start: int, k: int, modal: torch.Tensor) -> torch.Tensor:
+    """Rows whose categorical block ``[start, start + k)`` moves to another value than ``modal[current]``."""
+    cur = obs[:, start:start + k].argmax(-1)
+    return nxt[:, start:start + k].argmax(-1) != modal[cur]
+
+
+def rare_event_pvalues(
+    data: TensorDictBase,
+    layout: NodeLayout,
+    min_events: int,
+    *,
+    rare_data: TensorDictBase | None = None,
+    num_features: int = 24,
+    ridge: float = 1e-3,
+    bandwidth: float | None = None,
+    generator: torch.Generator | int | None = None,
+) -> torch.Tensor:
+    """p-values ``[M + N, M]`` of the rare categorical targets' columns (``discover(rare_events="test")``).
+
+    A categorical target of a layout with continuous nodes is *rare* when ``data`` and ``rare_data``
+    together hold at least one but fewer than ``min_events`` of its events (rows whose next value is
+    not the most common next value after the same current value in ``data``). Its column is tested
+    with :func:`~torchrl_grader.discovery.regression.regression_pvalues` (``conditioning="target"``:
+    state ``u -> v`` given ``(v_t, a_t)``, ``v -> v`` given ``a_t``, action ``a -> v`` given ``v_t``)
+    on ``data``, or, with ``rare_data``, on a case-control sample of both: every event of the
+    target, and as many of their non-events as ``data`` holds, drawn uniformly (seeded by
+    ``generator``). Selecting rows on the target's current and next values keeps every conditional
+    independence of the target given a set that holds its current value (the law of the sources
+    given those values is unchanged), so the test stays valid on the sample and gains power with
+    every event. Columns of the other targets are NaN.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_grader import Node, NodeLayout
+        >>> layout = NodeLayout([Node("x", 1, "continuous"), Node("z", 1, "continuous"), Node("hit", 2)],
+        ...                     [Node("a", 1, "continuous")])
+        >>> g = torch.Generator().manual_seed(0)
+        >>> x, z, a = torch.randn(3, 3000, 1, generator=g)
+        >>> hit = torch.zeros(3000, dtype=torch.long)
+        >>> nxt_hit = (x[:, 0] > 2.3).long()  # about 1 % events, caused by x only
+        >>> onehot = lambda v: torch.nn.functional.one_hot(v, 2).float()
+        >>> data = TensorDict({"observation": torch.cat([x, z, onehot(hit)], -1), "action": a,
+        ...                    ("next", "observation"): torch.cat([x, z, onehot(nxt_hit)], -1)}, [3000])
+        >>> p = rare_event_pvalues(data, layout, 100)
+        >>> (p[:, 2] < 0.01).tolist()  # x, z, hit, a -> hit
+        [True, False, False, False]
+    """
+    obs, act, nxt = _flat(data)
+    m, na = layout.num_state, layout.num_action
+    pvalues = torch.full((m + na, m), float("nan"), dtype=torch.float64)
+    if layout.all_categorical:
+        return pvalues
+    extra = _flat(rare_data) if rare_data is not None else None
+    if not isinstance(min_events, int) or isinstance(min_events, bool) or min_events < 1:
+        raise ValueError(f"min_events must be an int >= 1, got {min_events!r}.")
+    # The controls' draw has its own generator (seeded like the test's), so the test's random
+    # features do not depend on whether rare_data was given.
+    gen = torch.Generator().manual_seed(generator if isinstance(generator, int) else 0)
+    start = 0
+    for j, nd in enumerate(layout.state):
+        if not nd.is_categorical:
+            start += nd.size
+            continue
+        k = nd.size
+        cur = obs[:, start:start + k].argmax(-1)
+        new = nxt[:, start:start + k].argmax(-1)
+        counts = torch.bincount(cur * k + new, minlength=k * k).view(k, k)
+        modal = counts.argmax(-1)
+        events = int((counts.sum(-1) - counts.amax(-1)).sum())
+        rows = (obs, act, nxt)
+        if extra is not None and extra[0].shape[0]:
+            # Case-control sample of data + rare_data: every event, and as many non-events as
+            # ``data`` has, drawn uniformly from both (controls from the window alone would
+            # compare older events with newer non-events: a change of policy would show as
+            # dependence).
+            pooled = tuple(torch.cat([mine, theirs]) for mine, theirs in zip(rows, extra))
+            is_event = _event_rows(pooled[0], pooled[2], start, k, modal)
+            events = int(is_event.sum())
+            controls = torch.nonzero(~is_event).flatten()
+            n_controls = obs.shape[0] - int(_event_rows(obs, nxt, start, k, modal).sum())
+            controls = controls[torch.randperm(controls.numel(), generator=gen)[:n_controls]]
+            pick = torch.cat([torch.nonzero(is_event).flatten(), controls]).sort().values
+            rows = tuple(t[pick] for t in pooled)
+        if 0 < events < min_events:
+            mask = torch.zeros(m + na, m, dtype=torch.bool)
+            mask[:, j] = True
+            col = regression_pvalues(*rows, layout, test="conditional", mask=mask, num_features=num_features,
+                                     ridge=ridge, bandwidth=bandwidth, generator=generator, conditioning="target")
+            pvalues[:, j] = col[:, j]
+        start += nd.size
+    return pvalues

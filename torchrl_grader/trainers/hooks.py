@@ -11,7 +11,9 @@ from torchrl.trainers import TrainerHookBase
 from ..discovery import DEFAULT_TEST, discover
 from ..graph import CausalGraph
 
-__all__ = ["CausalDiscoveryHook"]
+__all__ = ["CausalDiscoveryHook", "RARE_POOLS"]
+
+RARE_POOLS = ("window", "buffer")
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +56,13 @@ class CausalDiscoveryHook(TrainerHookBase):
             partner (see :func:`~torchrl_grader.discovery.discover`). Default False.
         refine (bool): re-test every kept edge given the target's other kept parents (layouts
             with continuous nodes, see :func:`~torchrl_grader.discovery.discover`). Default False.
+        rare_events (str, optional): ``discover``'s rule for rare categorical targets under
+            ``min_informative`` (``"test"``, the default with continuous nodes, or ``"keep"``).
+        rare_pool (str): ``"window"`` (default): rare targets are tested on the window only;
+            ``"buffer"``: a rare target is tested on every event of the whole buffer plus as many
+            non-events as the window holds, drawn from the whole buffer (``discover``'s ``rare_data``
+            = the transitions before the window; every hit of a run stays in the buffer, while a
+            window of 2000 holds only the last ~67 Crash episodes' hits).
 
     Examples:
         >>> import torch
@@ -92,6 +101,8 @@ class CausalDiscoveryHook(TrainerHookBase):
         conditioning: str = "target",
         interactions: bool = False,
         refine: bool = False,
+        rare_events: str | None = None,
+        rare_pool: str = "window",
     ):
         if every_episodes < 1:
             raise ValueError(f"every_episodes must be >= 1, got {every_episodes}.")
@@ -99,8 +110,14 @@ class CausalDiscoveryHook(TrainerHookBase):
             raise ValueError(f"window must be >= 1, got {window}.")
         if not 0.0 < eta < 1.0:
             raise ValueError(f"eta must lie in (0, 1), got {eta!r}.")
+        if rare_pool not in RARE_POOLS:
+            raise ValueError(f"Unknown rare_pool {rare_pool!r}; expected one of {RARE_POOLS}.")
+        if rare_pool == "buffer" and (graph.layout.all_categorical or rare_events == "keep"):
+            raise ValueError("rare_pool='buffer' needs rare_events='test' (the default), on a layout with continuous nodes.")
         self.replay_buffer = replay_buffer
         self.graph = graph
+        self.rare_events = rare_events
+        self.rare_pool = rare_pool
         self.every_episodes = every_episodes
         self.window = window
         self.eta = eta
@@ -119,22 +136,32 @@ class CausalDiscoveryHook(TrainerHookBase):
         self.last_metrics: dict[str, float] = {}
         self._pending_log: dict[str, float] = {}
 
-    def recent(self) -> TensorDictBase:
-        """The ``window`` most recent transitions of the buffer, oldest first."""
+    def _indices(self, older: bool = False) -> torch.Tensor:
         rb = self.replay_buffer
         size = len(rb)
         w = min(self.window, size)
-        capacity = rb._storage.max_size
-        start = rb.write_count - w
-        idx = (torch.arange(start, start + w) % capacity) if size == capacity else torch.arange(size - w, size)
-        return rb[idx]
+        first, last = (0, size - w) if older else (size - w, size)
+        if size == rb._storage.max_size:  # full circular storage: slot of the k-th oldest entry
+            return (torch.arange(first, last) + rb.write_count - size) % size
+        return torch.arange(first, last)
+
+    def recent(self) -> TensorDictBase:
+        """The ``window`` most recent transitions of the buffer, oldest first."""
+        return self.replay_buffer[self._indices()]
+
+    def older(self) -> TensorDictBase | None:
+        """The buffer's transitions before the window, oldest first (``None`` when there are none)."""
+        idx = self._indices(older=True)
+        return self.replay_buffer[idx] if idx.numel() else None
 
     def run_discovery(self) -> dict[str, float]:
         """Runs discovery now, updates the graph in place and returns the metrics."""
         data = self.recent()
         estimate = discover(data, self.graph.layout, eta=self.eta, test=self.test, min_samples=self.min_samples,
                             screening=self.screening, min_informative=self.min_informative,
-                            conditioning=self.conditioning, interactions=self.interactions, refine=self.refine)
+                            conditioning=self.conditioning, interactions=self.interactions, refine=self.refine,
+                            rare_events=self.rare_events,
+                            rare_data=self.older() if self.rare_pool == "buffer" else None)
         self.graph.update_(estimate)
         self.num_discoveries += 1
         metrics: dict[str, float] = {"graph_edges": float(self.graph.num_edges), "discovery_samples": float(data.numel())}

@@ -8,4 +8,6 @@ screening: false      # PC order-1 screening of state parents (see README, Disco
 interactions: false   # order-1 search for parents that act only with a partner (see README, Discovery)
 min_informative: 0    # keep the edges of targets with 1..min_informative-1 events (rare events)
 refine: false         # re-test kept edges given the target's other kept parents (continuous/mixed layouts)
+rare_events: null     # rare categorical targets under min_informative: test (default with continuous nodes) | keep
+rare_pool: window     # window | buffer: a rare target's events among the buffer's older transitions join its test
 offline_episodes: 100 # random-policy episodes for graph_mode=offline

@@ -43,8 +43,12 @@ discovery:
   # the calibration scenario (0 of 2240 null pairs at n = 400, power 93 %).
   conditioning: all
   refine: true
-  # The collision node changes only when a pedestrian is hit: too rarely for the regression test,
-  # which on 2000 transitions with ~1 % hits found none of its 5 parents (SHD 26, crash0 reading only
-  # itself). While a window holds fewer than 100 hits (with window 2000, i.e. <= 67 episodes of one
-  # hit each: always), crash0/crash1 keep an edge from every source that varies (README, "Environments").
+  # The collision node changes only when a pedestrian is hit (~1 % of the transitions): with
+  # conditioning=all and refine the test finds at most 2 of its 5 parents (each is largely redundant
+  # given the others). While crash0/crash1 have fewer than 100 hits (always, in a 200-episode run),
+  # their columns are tested with the small (v_t, a_t) sets instead, unrefined (rare_events=test:
+  # all 5 parents on 4 benchmark data sets of 2000 transitions, SHD 34 -> 17 on average against
+  # keeping every varying source), on the window plus every older hit in the buffer (rare_pool).
   min_informative: 100
+  rare_events: test
+  rare_pool: buffer
