@@ -404,12 +404,33 @@ def _loo_restricted(a: torch.Tensor, ridge: float):
     """
     n, fa = a.shape
     lam = ridge * (n - 1)
-    gram = (a.T @ a).to(torch.float64)
+    gram = _gram(a).to(torch.float64)
     gram.diagonal().add_(lam)
     chol = _cholesky(gram)
     q = torch.linalg.solve_triangular(chol.mT.to(a.dtype), a, upper=True, left=False)
     h = torch.linalg.vector_norm(q, dim=1).to(torch.float64).square_()
     return chol, q, h, lam
+
+
+def _gram(a: torch.Tensor, block: int = 192) -> torch.Tensor:
+    """``a.T @ a`` from its upper block triangle (about half the products of one matrix product).
+
+    PyTorch has no symmetric rank-k update (BLAS ``syrk``); the Gram matrices of the restricted
+    designs (about 1,100 columns on Crash with ``conditioning="all"``) were a third of a Crash
+    ``discover`` call. Measured with ``benchmarks/discovery_continuous.py``'s designs (2000 x 1077,
+    float32, one thread, another job on the second core): 63 ms in blocks of 180 columns vs 114 ms
+    for ``a.T @ a``.
+    """
+    fa = a.shape[1]
+    if fa <= 2 * block:
+        return a.T @ a
+    at = a.T.contiguous()
+    out = torch.empty(fa, fa, dtype=a.dtype)
+    for i in range(0, fa, block):
+        rows = at[i:i + block] @ a[:, i:]  # block row i, from the diagonal block on
+        out[i:i + block, i:] = rows
+        out[i:, i:i + block] = rows.T
+    return out
 
 
 def _loo_pvalues(restricted, b, y) -> torch.Tensor:
