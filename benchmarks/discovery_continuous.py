@@ -142,6 +142,9 @@ def main():
     p.add_argument("--refine", action="store_true",
                    help="ours with discover(refine=True): kept edges re-tested given the target's other kept "
                         "parents (timed in full); the first-level SHD is printed beside it")
+    p.add_argument("--min-informative", type=int, default=0,
+                   help="ours with discover(min_informative=K): rare categorical targets (Crash's collision "
+                        "node) tested with the small conditioning sets (rare_events='test', the Crash preset: 100)")
     args = p.parse_args()
     _import_fcit()
     torch.set_num_threads(args.threads)
@@ -163,12 +166,13 @@ def main():
     pairs = (layout.num_state + layout.num_action) * layout.num_state
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {layout!r}; {runs[0][0].numel()} transitions, "
           f"{pairs} candidate edges, eta={args.eta}, conditioning={args.conditioning}, refine={args.refine}, "
+          f"min_informative={args.min_informative}, "
           f"{len(runs)} data sets")
     print(f"{'set':>3s} {'true':>5s} {'ours s':>8s} {'fcit s':>8s} {'ratio':>7s} {'SHD ours':>9s} {'SHD fcit':>9s} {'fcit NaN':>8s}"
           + (f" {'SHD 1st':>8s}" if args.refine else ""))
     totals = np.zeros(4)
     for k, (data, lay, true) in enumerate(runs, start=0 if args.data else args.seed_offset):
-        kw = dict(eta=args.eta, conditioning=args.conditioning, refine=args.refine)
+        kw = dict(eta=args.eta, conditioning=args.conditioning, refine=args.refine, min_informative=args.min_informative)
         discover(data, lay, **kw)  # warm-up
         t = time.perf_counter()
         ours = discover(data, lay, **kw)
