@@ -498,6 +498,7 @@ def run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
             refine=cfg.discovery.get("refine", False),
             rare_events=cfg.discovery.get("rare_events", None),
             rare_pool=cfg.discovery.get("rare_pool", "window"),
+            rare_slack=float(cfg.discovery.get("rare_slack", 0.0)),
         )
         discovery.register(trainer)
 

@@ -489,3 +489,30 @@ def test_crash_collision_parents_found_by_the_rare_event_test():
     assert set(tested.parents("crash0")) == parents
     assert not (set(discover(data, layout, conditioning="all", refine=True).parents("crash0")) >= parents)
     assert tested.metrics(true)["shd"] + 10 <= kept.metrics(true)["shd"]
+
+
+def test_rare_slack_keeps_the_strongest_sources_of_a_target_with_few_events():
+    # 5 hits: the test's p-values cannot go below attainable_pvalue(5) = 0.057, so at eta = 0.01
+    # crash0 reads nothing; rare_slack=2 keeps the sources below 2 x 0.057 (measured on data sets
+    # 0-3 with 5 hits: 15 of the 20 true parents, 1 non-parent; set 2: all 5, none)
+    from discovery_continuous import crash_transitions
+    from torchrl_grader.discovery import attainable_pvalue
+
+    data, layout, true = crash_transitions(2000, seed=2)
+    sl = layout.state_slices()[layout.state_names.index("crash0")]
+    hit = (data["observation"][:, sl].argmax(-1) == 0) & (data["next", "observation"][:, sl].argmax(-1) == 1)
+    rows = torch.cat([torch.nonzero(~hit).flatten(), torch.nonzero(hit).flatten()[:5]]).sort().values
+    few = data[rows]
+    kw = dict(conditioning="all", refine=True, min_informative=100)
+    parents = set(true.parents("crash0")) - {"crash0"}
+    assert set(discover(few, layout, **kw).parents("crash0")) - {"crash0"} == set()
+    slack = set(discover(few, layout, rare_slack=2.0, **kw).parents("crash0")) - {"crash0"}
+    assert len(slack & parents) >= 4 and len(slack - parents) <= 1
+    # with enough events the slack no longer changes anything (2 x attainable < eta from 14 events)
+    assert float(2 * attainable_pvalue(14)) < 0.01 < float(2 * attainable_pvalue(13))
+    full = discover(data, layout, **kw)
+    assert torch.equal(discover(data, layout, rare_slack=2.0, **kw).adjacency, full.adjacency)
+    with pytest.raises(ValueError, match="rare_slack"):
+        discover(data, layout, rare_slack=-1.0, **kw)
+    with pytest.raises(ValueError, match="rare_slack"):
+        discover(data, layout, rare_slack=2.0, rare_events="keep", **kw)

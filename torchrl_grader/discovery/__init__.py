@@ -14,7 +14,7 @@ from .regression import CONDITIONING, conditioning_sets, regression_pvalues
 __all__ = ["discover", "independence_pvalues", "categorical_pvalues", "regression_pvalues", "conditioning_sets",
            "TESTS", "STATISTICS", "CATEGORICAL_PAIRS", "DEFAULT_TEST", "CONDITIONING", "interaction_parents",
            "screen_state_parents", "informative_counts", "refine_edges", "REFINE_Z_FEATURES", "rare_event_edges",
-           "rare_event_pvalues", "RARE_EVENTS"]
+           "rare_event_pvalues", "RARE_EVENTS", "attainable_pvalue"]
 
 
 CATEGORICAL_PAIRS = ("chi2", "regression")
@@ -171,6 +171,7 @@ def discover(
     refine: bool = False,
     rare_events: str | None = None,
     rare_data: TensorDictBase | None = None,
+    rare_slack: float = 0.0,
 ) -> CausalGraph:
     """Estimates the transition causal graph from a batch of transitions.
 
@@ -264,6 +265,18 @@ def discover(
             non-events as ``data`` holds, drawn from both (a case-control sample, which leaves the
             target's conditional independences unchanged; :func:`rare_event_pvalues`). Only with
             ``rare_events="test"``; the rest of the graph uses ``data`` alone.
+        rare_slack (float): with ``rare_events="test"``, a rare target with ``k`` events keeps
+            the sources whose p-value is below ``max(eta, rare_slack * attainable_pvalue(k))``
+            instead of ``eta``. With ``k`` events the test's p-value cannot go much below
+            ``Phi(-sqrt(k / 2))`` (:func:`attainable_pvalue`: 0.057 at 5 events), so below ~11
+            events no source can pass ``eta = 0.01`` and the target would read nothing. The slack
+            keeps the sources with the strongest evidence the data can give: many of them at 1-2
+            events (near the keep-every-source rule), fewer as events accumulate, and from
+            ``k`` with ``rare_slack * Phi(-sqrt(k / 2)) < eta`` (14 events at slack 2) the level is
+            ``eta``. Default 0 (off). Measured on Crash data sets 0-3 with 1 / 2 / 5 / 10 / 15 of
+            their hits kept, true parents (of 20) / non-parents kept at slack 2: 10 / 11, 14 / 11,
+            15 / 1, 11 / 0, 15 / 0; without slack 0 / 0 up to 5 hits (README, "Rare events with
+            continuous nodes").
 
     Tests. All-categorical layouts use the chi-square tests of
     :mod:`~torchrl_grader.discovery.independence` (unchanged). Any pair that involves a continuous
@@ -304,6 +317,10 @@ def discover(
                          "edges of rare chi-square strata (rare_events='keep').")
     if rare_data is not None and rare_events != "test":
         raise ValueError("rare_data is used only with rare_events='test'.")
+    if not isinstance(rare_slack, (int, float)) or isinstance(rare_slack, bool) or rare_slack < 0:
+        raise ValueError(f"rare_slack must be a number >= 0, got {rare_slack!r}.")
+    if rare_slack and rare_events != "test":
+        raise ValueError("rare_slack is used only with rare_events='test'.")
     if refine and layout.all_categorical and categorical_pairs == "chi2":
         raise ValueError("refine needs the regression test: an all-categorical layout uses the chi-square "
                          "test unless categorical_pairs='regression' (screening is its order-1 step).")
@@ -323,10 +340,14 @@ def discover(
         if rare_events == "keep":
             keep = keep | rare_event_edges(data, layout, min_informative)
         else:
-            rare_p = rare_event_pvalues(data, layout, min_informative, rare_data=rare_data, num_features=num_features,
-                                        ridge=ridge, bandwidth=bandwidth, generator=generator)
+            rare_p, events = rare_event_pvalues(data, layout, min_informative, rare_data=rare_data,
+                                                num_features=num_features, ridge=ridge, bandwidth=bandwidth,
+                                                generator=generator, return_events=True)
             rare_cols = torch.isfinite(rare_p).all(0)
-            keep[:, rare_cols] = rare_p[:, rare_cols] < eta
+            # With few events the test cannot reach eta (attainable_pvalue); rare_slack > 0 keeps
+            # the sources whose p-value is within that factor of the attainable one instead.
+            level = torch.clamp(rare_slack * attainable_pvalue(events), min=float(eta))
+            keep[:, rare_cols] = rare_p[:, rare_cols] < level[rare_cols]
     elif screening or min_informative or interactions:
         if not layout.all_categorical or test != "conditional":
             raise ValueError("screening, min_informative and interactions need an all-categorical layout and "
@@ -418,7 +439,8 @@ def rare_event_pvalues(
     ridge: float = 1e-3,
     bandwidth: float | None = None,
     generator: torch.Generator | int | None = None,
-) -> torch.Tensor:
+    return_events: bool = False,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """p-values ``[M + N, M]`` of the rare categorical targets' columns (``discover(rare_events="test")``).
 
     A categorical target of a layout with continuous nodes is *rare* when ``data`` and ``rare_data``
@@ -431,7 +453,8 @@ def rare_event_pvalues(
     ``generator``). Selecting rows on the target's current and next values keeps every conditional
     independence of the target given a set that holds its current value (the law of the sources
     given those values is unchanged), so the test stays valid on the sample and gains power with
-    every event. Columns of the other targets are NaN.
+    every event. Columns of the other targets are NaN. With ``return_events``, also the events
+    counted per target (``[M]``, int64; 0 for continuous targets).
 
     Examples:
         >>> import torch
@@ -453,8 +476,9 @@ def rare_event_pvalues(
     obs, act, nxt = _flat(data)
     m, na = layout.num_state, layout.num_action
     pvalues = torch.full((m + na, m), float("nan"), dtype=torch.float64)
+    counted = torch.zeros(m, dtype=torch.long)
     if layout.all_categorical:
-        return pvalues
+        return (pvalues, counted) if return_events else pvalues
     extra = _flat(rare_data) if rare_data is not None else None
     if not isinstance(min_events, int) or isinstance(min_events, bool) or min_events < 1:
         raise ValueError(f"min_events must be an int >= 1, got {min_events!r}.")
@@ -492,5 +516,22 @@ def rare_event_pvalues(
             col = regression_pvalues(*rows, layout, test="conditional", mask=mask, num_features=num_features,
                                      ridge=ridge, bandwidth=bandwidth, generator=generator, conditioning="target")
             pvalues[:, j] = col[:, j]
+        counted[j] = events
         start += nd.size
-    return pvalues
+    return (pvalues, counted) if return_events else pvalues
+
+
+def attainable_pvalue(events: torch.Tensor | int) -> torch.Tensor:
+    """About the smallest p-value the regression test can give a target with ``events`` events.
+
+    Its statistic is the studentised mean of per-sample terms (``T = sqrt(n / 2) mean / sd``); when
+    only ``k`` samples carry it, equally, ``T = sqrt(k / 2)`` whatever ``n``, so ``p >= Phi(-sqrt(k / 2))``:
+    0.24 at 1 event, 0.057 at 5, 0.013 at 10, below 0.01 from 11 on. Unequal terms give larger
+    p-values. Used by ``discover(rare_slack=...)``.
+
+    Examples:
+        >>> [round(float(p), 3) for p in attainable_pvalue(torch.tensor([1, 5, 10, 20]))]
+        [0.24, 0.057, 0.013, 0.001]
+    """
+    k = torch.as_tensor(events, dtype=torch.float64)
+    return torch.special.ndtr(-torch.sqrt(k / 2.0))

@@ -63,6 +63,8 @@ class CausalDiscoveryHook(TrainerHookBase):
             non-events as the window holds, drawn from the whole buffer (``discover``'s ``rare_data``
             = the transitions before the window; every hit of a run stays in the buffer, while a
             window of 2000 holds only the last ~67 Crash episodes' hits).
+        rare_slack (float): ``discover``'s level for rare targets with too few events to reach
+            ``eta`` (a multiple of the attainable p-value). Default 0 (off).
 
     Examples:
         >>> import torch
@@ -103,6 +105,7 @@ class CausalDiscoveryHook(TrainerHookBase):
         refine: bool = False,
         rare_events: str | None = None,
         rare_pool: str = "window",
+        rare_slack: float = 0.0,
     ):
         if every_episodes < 1:
             raise ValueError(f"every_episodes must be >= 1, got {every_episodes}.")
@@ -118,6 +121,7 @@ class CausalDiscoveryHook(TrainerHookBase):
         self.graph = graph
         self.rare_events = rare_events
         self.rare_pool = rare_pool
+        self.rare_slack = rare_slack
         self.every_episodes = every_episodes
         self.window = window
         self.eta = eta
@@ -161,7 +165,8 @@ class CausalDiscoveryHook(TrainerHookBase):
                             screening=self.screening, min_informative=self.min_informative,
                             conditioning=self.conditioning, interactions=self.interactions, refine=self.refine,
                             rare_events=self.rare_events,
-                            rare_data=self.older() if self.rare_pool == "buffer" else None)
+                            rare_data=self.older() if self.rare_pool == "buffer" else None,
+                            rare_slack=self.rare_slack)
         self.graph.update_(estimate)
         self.num_discoveries += 1
         metrics: dict[str, float] = {"graph_edges": float(self.graph.num_edges), "discovery_samples": float(data.numel())}

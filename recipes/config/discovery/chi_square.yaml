@@ -10,4 +10,5 @@ min_informative: 0    # keep the edges of targets with 1..min_informative-1 even
 refine: false         # re-test kept edges given the target's other kept parents (continuous/mixed layouts)
 rare_events: null     # rare categorical targets under min_informative: test (default with continuous nodes) | keep
 rare_pool: window     # window | buffer: a rare target's events among the buffer's older transitions join its test
+rare_slack: 0.0       # with rare_events=test: level max(eta, slack * attainable p-value) for rare targets with few events
 offline_episodes: 100 # random-policy episodes for graph_mode=offline

@@ -52,3 +52,8 @@ discovery:
   min_informative: 100
   rare_events: test
   rare_pool: buffer
+  # Below ~11 hits the test cannot reach eta = 0.01 (its p-value is at least Phi(-sqrt(k / 2))), so
+  # crash0 would read nothing and the planner could never foresee a hit (measured: 2 hits in 130
+  # episodes, seed 0). Sources with p < 2 x that floor are kept instead: on Crash data with 5 hits
+  # kept (4 sets), 15 of the 20 true parents and 1 non-parent (README, "Rare events").
+  rare_slack: 2.0
