@@ -625,7 +625,12 @@ def _plot_curves(history, path):
     plt.close(fig)
 
 
-@hydra.main(version_base="1.3", config_path="config", config_name="grader")
+# Absolute, so that the recipe also runs when its main() is called from another script (a
+# relative config_path is resolved against the calling module, which is not this file then).
+CONFIG_DIR = str(pathlib.Path(__file__).resolve().parent / "config")
+
+
+@hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="grader")
 def main(cfg: DictConfig) -> None:
     summary = train(cfg)
     name = {"grader": "GRADER", "score": "Score"}.get(cfg.method, cfg.method.upper())

@@ -48,6 +48,25 @@ def test_tiny_run_writes_run_folder_and_wandb_files_and_reproduces(tmp_path):
     assert (run_dir / "graph.json").read_text() == (tmp_path / "again" / "graph.json").read_text()
 
 
+def test_recipe_mains_run_when_called_from_another_script(tmp_path):
+    # A wrapper script elsewhere (another folder, another __main__) imports the recipes and calls
+    # their Hydra main(): the config folder must not be looked up relative to the caller.
+    wrapper = tmp_path / "wrapper.py"
+    wrapper.write_text(
+        "import sys\n"
+        f"sys.path.insert(0, {str(ROOT / 'recipes')!r})\n"
+        "import grader, icin, sac\n"
+        "for recipe in (grader, sac, icin):\n"
+        "    sys.argv = ['wrapper', '--cfg', 'job', 'seed=7']\n"
+        "    recipe.main()\n"
+    )
+    res = subprocess.run([sys.executable, str(wrapper)], cwd=tmp_path, capture_output=True, text=True, timeout=180)
+    assert res.returncode == 0, res.stderr[-2000:]
+    for method in ("grader", "sac", "icin"):
+        assert f"method: {method}" in res.stdout
+    assert res.stdout.count("seed: 7") == 3
+
+
 def test_unknown_config_key_is_rejected():
     with pytest.raises(ConfigCompositionException, match="foo"):
         config(["foo=1"])
