@@ -1,0 +1,49 @@
+import pytest
+import torch
+from recipe_utils import compose_config, load_recipe
+
+from torchrl_grader import CausalGraph, Node, NodeLayout
+
+refit = load_recipe("refit")
+
+
+def test_refit_graph_swaps_exactly_the_named_columns():
+    layout = NodeLayout([Node("a", 2), Node("b", 2), Node("c", 2)], [Node("u", 2)])
+    true = CausalGraph.from_edges(layout, [("a", "a"), ("b", "b"), ("c", "c"), ("u", "a"), ("a", "b")])
+    discovered = torch.ones(4, 3, dtype=torch.bool)
+    g = refit.refit_graph("discovered", discovered, true, ["b"])
+    assert torch.equal(g.adjacency[:, 1], true.adjacency.bool()[:, 1])
+    assert g.adjacency[:, [0, 2]].all()  # the other columns are the discovered ones
+    assert torch.equal(refit.refit_graph("true", None, true).adjacency, true.adjacency.bool())
+    assert refit.refit_graph("full", None, true, ["a"]).adjacency[:, 1:].all()
+    with pytest.raises(ValueError, match="'u' is not a state node"):
+        refit.refit_graph("true", None, true, ["u"])
+    with pytest.raises(ValueError, match="needs the checkpoint of a run with graph_mode=discovered"):
+        refit.refit_graph("discovered", None, true)
+    with pytest.raises(ValueError, match="is not one of"):
+        refit.refit_graph("oracle", None, true)
+
+
+def test_refit_fits_on_the_run_buffer_and_tests_reproducibly(tmp_path):
+    recipe = load_recipe("grader")
+    tiny = ["train_episodes=6", "eval.every_episodes=6", "eval.episodes=1", "eval.final_episodes=2",
+            "planner.num_candidates=32", "discovery.every_episodes=3", "model.max_optim_steps=4",
+            "progress_bar=false", "logger.wandb=false", "checkpoint.every_batches=2", "checkpoint.keep=true",
+            f"run_dir={tmp_path}"]
+    recipe.train(compose_config(tiny))
+    state = recipe.RunCheckpoint(tmp_path / "checkpoint.pt").load()
+    stored = state["trainer"]["replay_buffer"]["replay_buffer"]["_storage"]
+    kw = dict(steps=30, episodes=2, progress=False)
+    out = refit.refit(tmp_path, graph="true", **kw)
+    assert out["shd"] == 0 and out["buffer_transitions"] == int(stored["_len"])
+    first, final = sum(out["first_losses"].values()), sum(out["final_losses"].values())
+    assert final < first  # the model was fitted
+    again = refit.refit(tmp_path, graph="true", **kw)
+    assert again["final_losses"] == out["final_losses"] and again["success_rate"] == out["success_rate"]
+    swapped = refit.refit(tmp_path, graph="discovered", true_columns=["obj0"], **kw)
+    base = recipe.make_env(recipe.OmegaConf.load(tmp_path / "config.yaml"), "test", None, 0)._env.unwrapped
+    assert base.node_layout.state_names[0] == "obj0"
+    expected = refit.refit_graph("discovered", state["trainer"]["causal_discovery"]["adjacency"], base.true_graph, ["obj0"])
+    assert swapped["shd"] == expected.shd(base.true_graph) and swapped["edges"] == expected.num_edges
+    with pytest.raises(FileNotFoundError, match="checkpoint.keep=true"):
+        refit.refit(tmp_path, checkpoint=tmp_path / "missing.pt", **kw)
