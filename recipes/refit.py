@@ -18,7 +18,8 @@ normalization and event replay) for ``--steps`` gradient steps on the whole buff
 
 with ``--true-columns NODE ...`` the named target nodes' parent sets replaced by their true ones
 (``--graph discovered --true-columns crash0 crash1``: the discovered graph with the collision
-nodes' true parents). The model is then tested like a run's final test: ``--episodes`` greedy
+nodes' true parents), and with ``--discovered-columns NODE ...`` by the discovered ones
+(``--graph true --discovered-columns ego_vel``). The model is then tested like a run's final test: ``--episodes`` greedy
 episodes of the test split with the run's planner, the test env seeded with ``--seed`` (default:
 the run's seed + 10000, as ``recipes/retest.py``), so every graph is tested on the same start
 states. ``--model-seed`` seeds the model's initialisation and batches (default: the run's seed).
@@ -47,26 +48,31 @@ GRAPHS = ("discovered", "true", "full")
 
 
 def refit_graph(base: str, discovered: torch.Tensor | None, true_graph: CausalGraph,
-                true_columns=()) -> CausalGraph:
+                true_columns=(), discovered_columns=()) -> CausalGraph:
     """The graph to refit with: ``base`` (one of :data:`GRAPHS`) with the parent sets of the target
-    nodes ``true_columns`` taken from ``true_graph``."""
+    nodes ``true_columns`` taken from ``true_graph`` and those of ``discovered_columns`` from
+    ``discovered``."""
     layout = true_graph.layout
     if base not in GRAPHS:
         raise ValueError(f"graph={base!r} is not one of {GRAPHS}.")
+    if set(true_columns) & set(discovered_columns):
+        raise ValueError(f"columns {sorted(set(true_columns) & set(discovered_columns))} are both true and discovered.")
+    if (base == "discovered" or discovered_columns) and discovered is None:
+        raise ValueError("the discovered graph needs the checkpoint of a run with graph_mode=discovered "
+                         "(it has no discovered adjacency).")
     if base == "discovered":
-        if discovered is None:
-            raise ValueError("graph='discovered' needs the checkpoint of a run with graph_mode=discovered "
-                             "(it has no discovered adjacency).")
         adj = torch.as_tensor(discovered).bool().clone()
     elif base == "true":
         adj = true_graph.adjacency.bool().clone()
     else:
         adj = CausalGraph.full(layout).adjacency.bool().clone()
-    for name in true_columns:
-        if name not in layout.state_names:
-            raise ValueError(f"--true-columns: {name!r} is not a state node; state nodes: {layout.state_names}.")
-        j = layout.state_names.index(name)
-        adj[:, j] = true_graph.adjacency.bool()[:, j]
+    for names, source, flag in ((true_columns, true_graph.adjacency, "--true-columns"),
+                                (discovered_columns, discovered, "--discovered-columns")):
+        for name in names:
+            if name not in layout.state_names:
+                raise ValueError(f"{flag}: {name!r} is not a state node; state nodes: {layout.state_names}.")
+            j = layout.state_names.index(name)
+            adj[:, j] = torch.as_tensor(source).bool()[:, j]
     return CausalGraph(layout, adj)
 
 
@@ -79,7 +85,7 @@ def load_buffer(path: pathlib.Path, cfg) -> tuple[TensorDictReplayBuffer, torch.
     return buffer, (hook["adjacency"] if hook is not None else None)
 
 
-def refit(run_dir, *, graph: str = "discovered", true_columns=(), checkpoint=None, steps: int = 4000,
+def refit(run_dir, *, graph: str = "discovered", true_columns=(), discovered_columns=(), checkpoint=None, steps: int = 4000,
           episodes: int = 30, seed: int | None = None, model_seed: int | None = None, progress: bool = True) -> dict:
     """Refits and tests as the module docstring says; returns the printed figures as a dict."""
     run_dir = pathlib.Path(run_dir)
@@ -101,7 +107,7 @@ def refit(run_dir, *, graph: str = "discovered", true_columns=(), checkpoint=Non
     base = probe.unwrapped if hasattr(probe, "unwrapped") else probe._env.unwrapped
     layout, goal_nodes, true_graph = base.node_layout, getattr(base, "goal_nodes", None), base.true_graph
     probe.close()
-    g = refit_graph(graph, discovered, true_graph, true_columns)
+    g = refit_graph(graph, discovered, true_graph, true_columns, discovered_columns)
 
     rec.seed_everything(cfg.seed if model_seed is None else model_seed)
     model = rec.build_world_model(cfg, layout, g)
@@ -141,6 +147,7 @@ def refit(run_dir, *, graph: str = "discovered", true_columns=(), checkpoint=Non
     metrics = g.metrics(true_graph)
     return {
         "run": str(run_dir), "checkpoint": str(ckpt), "graph": graph, "true_columns": list(true_columns),
+        "discovered_columns": list(discovered_columns),
         "buffer_transitions": len(buffer), "goal_events": events.num_events if events is not None else None,
         "steps": steps, "first_losses": first, "final_losses": {k: float(v.detach()) for k, v in losses.items() if k.startswith("loss_")},
         "shd": int(metrics["shd"]), "edges": g.num_edges, "episodes": episodes, "seed": seed,
@@ -153,6 +160,7 @@ def main():
     p.add_argument("run")
     p.add_argument("--graph", default="discovered", choices=GRAPHS)
     p.add_argument("--true-columns", nargs="*", default=[])
+    p.add_argument("--discovered-columns", nargs="*", default=[])
     p.add_argument("--checkpoint", default=None)
     p.add_argument("--steps", type=int, default=4000)
     p.add_argument("--episodes", type=int, default=30)
@@ -160,9 +168,11 @@ def main():
     p.add_argument("--model-seed", type=int, default=None)
     p.add_argument("--json", default=None)
     args = p.parse_args()
-    r = refit(args.run, graph=args.graph, true_columns=args.true_columns, checkpoint=args.checkpoint,
+    r = refit(args.run, graph=args.graph, true_columns=args.true_columns,
+              discovered_columns=args.discovered_columns, checkpoint=args.checkpoint,
               steps=args.steps, episodes=args.episodes, seed=args.seed, model_seed=args.model_seed)
     cols = f" + true columns {' '.join(r['true_columns'])}" if r["true_columns"] else ""
+    cols += f" + discovered columns {' '.join(r['discovered_columns'])}" if r["discovered_columns"] else ""
     print(f"{r['run']} ({r['buffer_transitions']} transitions, {r['goal_events']} goal events), graph "
           f"{r['graph']}{cols}: SHD {r['shd']}, {r['edges']} edges; {r['steps']} steps in {r['fit_s']:.0f} s; "
           f"success {r['success_rate']:.3f} over {r['episodes']} test episodes (seed {r['seed']})", flush=True)

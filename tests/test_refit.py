@@ -18,8 +18,14 @@ def test_refit_graph_swaps_exactly_the_named_columns():
     assert refit.refit_graph("full", None, true, ["a"]).adjacency[:, 1:].all()
     with pytest.raises(ValueError, match="'u' is not a state node"):
         refit.refit_graph("true", None, true, ["u"])
+    back = refit.refit_graph("true", discovered, true, discovered_columns=["c"])
+    assert back.adjacency[:, 2].all() and torch.equal(back.adjacency[:, :2], true.adjacency.bool()[:, :2])
     with pytest.raises(ValueError, match="needs the checkpoint of a run with graph_mode=discovered"):
         refit.refit_graph("discovered", None, true)
+    with pytest.raises(ValueError, match="needs the checkpoint of a run with graph_mode=discovered"):
+        refit.refit_graph("true", None, true, discovered_columns=["a"])
+    with pytest.raises(ValueError, match="both true and discovered"):
+        refit.refit_graph("full", discovered, true, ["a"], ["a"])
     with pytest.raises(ValueError, match="is not one of"):
         refit.refit_graph("oracle", None, true)
 
