@@ -15,6 +15,8 @@ normalization and event replay) for ``--steps`` gradient steps on the whole buff
 
 * ``discovered``: the graph the run's discovery hook held at the checkpoint;
 * ``true``: the env's true graph; ``full``: every edge;
+* a path: a graph JSON file of the env's layout (``CausalGraph.save_json``), e.g. the graph another
+  discovery rule gives on the same buffer;
 
 with ``--true-columns NODE ...`` the named target nodes' parent sets replaced by their true ones
 (``--graph discovered --true-columns crash0 crash1``: the discovered graph with the collision
@@ -47,20 +49,25 @@ from model_errors import _recipe  # noqa: E402  (loads recipes/grader.py as a mo
 GRAPHS = ("discovered", "true", "full")
 
 
-def refit_graph(base: str, discovered: torch.Tensor | None, true_graph: CausalGraph,
+def refit_graph(base: "str | CausalGraph", discovered: torch.Tensor | None, true_graph: CausalGraph,
                 true_columns=(), discovered_columns=()) -> CausalGraph:
-    """The graph to refit with: ``base`` (one of :data:`GRAPHS`) with the parent sets of the target
-    nodes ``true_columns`` taken from ``true_graph`` and those of ``discovered_columns`` from
-    ``discovered``."""
+    """The graph to refit with: ``base`` (one of :data:`GRAPHS`, or a graph of the same layout) with
+    the parent sets of the target nodes ``true_columns`` taken from ``true_graph`` and those of
+    ``discovered_columns`` from ``discovered``."""
     layout = true_graph.layout
-    if base not in GRAPHS:
-        raise ValueError(f"graph={base!r} is not one of {GRAPHS}.")
+    if isinstance(base, CausalGraph):
+        if base.layout != layout:
+            raise ValueError(f"the given graph's layout {base.layout} is not the env's {layout}.")
+    elif base not in GRAPHS:
+        raise ValueError(f"graph={base!r} is not one of {GRAPHS} (or a graph JSON file).")
     if set(true_columns) & set(discovered_columns):
         raise ValueError(f"columns {sorted(set(true_columns) & set(discovered_columns))} are both true and discovered.")
     if (base == "discovered" or discovered_columns) and discovered is None:
         raise ValueError("the discovered graph needs the checkpoint of a run with graph_mode=discovered "
                          "(it has no discovered adjacency).")
-    if base == "discovered":
+    if isinstance(base, CausalGraph):
+        adj = base.adjacency.bool().clone()
+    elif base == "discovered":
         adj = torch.as_tensor(discovered).bool().clone()
     elif base == "true":
         adj = true_graph.adjacency.bool().clone()
@@ -107,7 +114,13 @@ def refit(run_dir, *, graph: str = "discovered", true_columns=(), discovered_col
     base = probe.unwrapped if hasattr(probe, "unwrapped") else probe._env.unwrapped
     layout, goal_nodes, true_graph = base.node_layout, getattr(base, "goal_nodes", None), base.true_graph
     probe.close()
-    g = refit_graph(graph, discovered, true_graph, true_columns, discovered_columns)
+    if graph not in GRAPHS:
+        if not pathlib.Path(graph).is_file():
+            raise FileNotFoundError(f"graph={graph!r} is neither one of {GRAPHS} nor a graph JSON file.")
+        base_graph = CausalGraph.load_json(graph)
+    else:
+        base_graph = graph
+    g = refit_graph(base_graph, discovered, true_graph, true_columns, discovered_columns)
 
     rec.seed_everything(cfg.seed if model_seed is None else model_seed)
     model = rec.build_world_model(cfg, layout, g)
@@ -158,7 +171,7 @@ def refit(run_dir, *, graph: str = "discovered", true_columns=(), discovered_col
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run")
-    p.add_argument("--graph", default="discovered", choices=GRAPHS)
+    p.add_argument("--graph", default="discovered", help=f"one of {GRAPHS}, or a graph JSON file (CausalGraph.save_json)")
     p.add_argument("--true-columns", nargs="*", default=[])
     p.add_argument("--discovered-columns", nargs="*", default=[])
     p.add_argument("--checkpoint", default=None)

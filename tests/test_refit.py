@@ -28,6 +28,12 @@ def test_refit_graph_swaps_exactly_the_named_columns():
         refit.refit_graph("full", discovered, true, ["a"], ["a"])
     with pytest.raises(ValueError, match="is not one of"):
         refit.refit_graph("oracle", None, true)
+    given = CausalGraph.from_edges(layout, [("c", "a")])
+    assert torch.equal(refit.refit_graph(given, None, true, ["c"]).adjacency[:, [0, 2]],
+                       torch.stack([given.adjacency.bool()[:, 0], true.adjacency.bool()[:, 2]], 1))
+    other = NodeLayout([Node("a", 2)], [Node("u", 2)])
+    with pytest.raises(ValueError, match="layout"):
+        refit.refit_graph(CausalGraph.full(other), None, true)
 
 
 def test_refit_fits_on_the_run_buffer_and_tests_reproducibly(tmp_path):
@@ -51,5 +57,10 @@ def test_refit_fits_on_the_run_buffer_and_tests_reproducibly(tmp_path):
     assert base.node_layout.state_names[0] == "obj0"
     expected = refit.refit_graph("discovered", state["trainer"]["causal_discovery"]["adjacency"], base.true_graph, ["obj0"])
     assert swapped["shd"] == expected.shd(base.true_graph) and swapped["edges"] == expected.num_edges
+    expected.save_json(tmp_path / "g.json")
+    from_file = refit.refit(tmp_path, graph=str(tmp_path / "g.json"), **kw)
+    assert from_file["shd"] == swapped["shd"] and from_file["final_losses"] == swapped["final_losses"]
+    with pytest.raises(FileNotFoundError, match="neither one of"):
+        refit.refit(tmp_path, graph="nope.json", **kw)
     with pytest.raises(FileNotFoundError, match="checkpoint.keep=true"):
         refit.refit(tmp_path, checkpoint=tmp_path / "missing.pt", **kw)
