@@ -362,7 +362,10 @@ def train(cfg: DictConfig) -> dict:
                                    min_informative=cfg.discovery.min_informative,
                                    conditioning=cfg.discovery.get("conditioning", "target"),
                                    interactions=cfg.discovery.get("interactions", False),
-                                   refine=cfg.discovery.get("refine", False)))
+                                   refine=cfg.discovery.get("refine", False),
+                                   rare_events=cfg.discovery.get("rare_events", None),
+                                   rare_slack=float(cfg.discovery.get("rare_slack", 0.0)),
+                                   min_effect=float(cfg.discovery.get("min_effect", 0.0))))
             log.info("offline graph from %d random transitions: %d edges", data.numel(), graph.num_edges)
         history, env_steps, resumed_wall = run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
                                                         true_graph, logger, device)
@@ -499,6 +502,7 @@ def run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
             rare_events=cfg.discovery.get("rare_events", None),
             rare_pool=cfg.discovery.get("rare_pool", "window"),
             rare_slack=float(cfg.discovery.get("rare_slack", 0.0)),
+            min_effect=float(cfg.discovery.get("min_effect", 0.0)),
         )
         discovery.register(trainer)
 

@@ -516,3 +516,50 @@ def test_rare_slack_keeps_the_strongest_sources_of_a_target_with_few_events():
         discover(data, layout, rare_slack=-1.0, **kw)
     with pytest.raises(ValueError, match="rare_slack"):
         discover(data, layout, rare_slack=2.0, rare_events="keep", **kw)
+
+
+def test_effect_size_estimates_the_explained_variance_and_min_effect_drops_weak_edges():
+    # y' = x + 0.1 w + noise(0.05): w explains ~1 % of y's variance given x, x ~99 %; u nothing.
+    g = torch.Generator().manual_seed(0)
+    n = 2000
+    x, w, u = (torch.randn(n, 1, generator=g) for _ in range(3))
+    layout = NodeLayout([Node("x", 1, "continuous"), Node("w", 1, "continuous"), Node("u", 1, "continuous"),
+                         Node("y", 1, "continuous")], [Node("a", 1, "continuous")])
+    y = x + 0.1 * w + 0.05 * torch.randn(n, 1, generator=g)
+    obs = torch.cat([x, w, u, torch.zeros(n, 1)], -1)
+    act = torch.randn(n, 1, generator=g)
+    nxt = torch.cat([x, w, u, y], -1)
+    data = TensorDict({"observation": obs, "action": act, ("next", "observation"): nxt}, [n])
+    p, effect = regression_pvalues(obs, act, nxt, layout, conditioning="all", return_effect=True)
+    assert torch.equal(p, regression_pvalues(obs, act, nxt, layout, conditioning="all"))
+    share_w = 0.01 / float(y.var())
+    assert 0.5 * share_w < float(effect[1, 3]) < 2 * share_w
+    assert float(effect[0, 3]) > 0.9 and abs(float(effect[2, 3])) < 1e-3 and abs(float(effect[4, 3])) < 1e-3
+    base = discover(data, layout, conditioning="all")
+    assert set(base.parents("y")) == {"x", "w"}
+    strict = discover(data, layout, conditioning="all", min_effect=3e-2)
+    assert set(strict.parents("y")) == {"x"}
+    assert set(discover(data, layout, conditioning="all", refine=True, min_effect=3e-2).parents("y")) == {"x"}
+    assert torch.equal(discover(data, layout, conditioning="all", min_effect=0.0).adjacency, base.adjacency)
+    for bad in (-1e-3, float("nan"), True, "1"):
+        with pytest.raises(ValueError, match="min_effect"):
+            discover(data, layout, min_effect=bad)
+    cat = NodeLayout([Node("a", 2)], [Node("b", 2)])
+    onehot = torch.nn.functional.one_hot(torch.randint(2, (100,), generator=g), 2).float()
+    cat_data = TensorDict({"observation": onehot, "action": onehot, ("next", "observation"): onehot}, [100])
+    with pytest.raises(ValueError, match="min_effect needs the regression test"):
+        discover(cat_data, cat, min_effect=1e-3)
+
+
+def test_min_effect_removes_misfit_edges_on_crash_data():
+    # Deterministic Crash dynamics: any misfit of the restricted model is a significant dependence
+    # for a correlated non-parent, but a tiny one. Data sets 0-6, conditioning all + refine + the
+    # rare-event test: mean SHD 16.9 -> 11.7 with min_effect=1e-4 (README, "Effect sizes").
+    from discovery_continuous import crash_transitions
+
+    data, layout, true = crash_transitions(2000, seed=2)
+    kw = dict(conditioning="all", refine=True, min_informative=100)
+    base, strict = discover(data, layout, **kw), discover(data, layout, min_effect=1e-4, **kw)
+    mb, ms = base.metrics(true), strict.metrics(true)
+    assert ms["shd"] + 3 <= mb["shd"] and ms["precision"] >= mb["precision"] + 0.05
+    assert set(strict.parents("crash0")) == set(base.parents("crash0"))  # rare-event columns untouched

@@ -1,12 +1,12 @@
 """Constraint-based discovery of the transition causal graph (paper Sec. 3.3, Appendix C.1)."""
 from __future__ import annotations
 
+import math
+
+import torch
 from tensordict import TensorDictBase
 
-from ..graph import CausalGraph, NodeLayout
-import torch
-
-from ..graph import Node
+from ..graph import CausalGraph, Node, NodeLayout
 from .independence import (STATISTICS, TESTS, categorical_pvalues, informative_counts, interaction_parents,
                            screen_state_parents)
 from .regression import CONDITIONING, conditioning_sets, regression_pvalues
@@ -43,10 +43,13 @@ def independence_pvalues(
     generator: torch.Generator | int | None = None,
     conditioning: str = "target",
     block_features: int | None = None,
+    return_effect: bool = False,
 ):
     """p-values ``[M + N, M]`` of the independence of every source at ``t`` and target at ``t + 1``.
 
-    See :func:`discover` for the arguments.
+    See :func:`discover` for the arguments. With ``return_effect=True`` also the effect sizes of
+    the regression test (``regression_pvalues(..., return_effect=True)``), ``inf`` for pairs that
+    the chi-square tests decide (no effect-size rule applies to them).
     """
     if test not in TESTS:
         raise ValueError(f"Unknown test {test!r}; expected one of {TESTS}.")
@@ -77,16 +80,18 @@ def independence_pvalues(
         raise ValueError(f"conditioning={conditioning!r} needs the regression test: an all-categorical layout "
                          f"uses the chi-square test unless categorical_pairs='regression'.")
     if layout.all_categorical and chi2:
-        return categorical_pvalues(obs, act, nxt, layout, test=test, statistic=statistic, correction=correction)
+        pvalues = categorical_pvalues(obs, act, nxt, layout, test=test, statistic=statistic, correction=correction)
+        return (pvalues, torch.full_like(pvalues, math.inf)) if return_effect else pvalues
     cat_state = [j for j, nd in enumerate(layout.state) if nd.is_categorical]
     use_chi2 = chi2 and bool(cat_state) and all(nd.is_categorical for nd in layout.action)
     mask = torch.ones(layout.num_state + layout.num_action, layout.num_state, dtype=torch.bool)
     if use_chi2:
         cat_rows = cat_state + list(range(layout.num_state, layout.num_state + layout.num_action))
         mask[torch.tensor(cat_rows)[:, None], torch.tensor(cat_state)[None, :]] = False
-    pvalues = regression_pvalues(obs, act, nxt, layout, test=test, mask=mask, num_features=num_features,
-                                 z_features=z_features, folds=folds, ridge=ridge, bandwidth=bandwidth,
-                                 generator=generator, conditioning=conditioning, block_features=block_features)
+    pvalues, effect = regression_pvalues(obs, act, nxt, layout, test=test, mask=mask, num_features=num_features,
+                                         z_features=z_features, folds=folds, ridge=ridge, bandwidth=bandwidth,
+                                         generator=generator, conditioning=conditioning,
+                                         block_features=block_features, return_effect=True)
     if use_chi2:
         # Pairs whose source, target and conditioning set are all categorical keep the chi-square
         # test: the sub-layout of the categorical state nodes (and all actions) gives the same
@@ -97,7 +102,8 @@ def independence_pvalues(
                                     correction=correction)
         rows = torch.tensor(cat_state + list(range(layout.num_state, layout.num_state + layout.num_action)))
         pvalues[rows[:, None], torch.tensor(cat_state)[None, :]] = sub_p
-    return pvalues
+        effect[rows[:, None], torch.tensor(cat_state)[None, :]] = math.inf
+    return (pvalues, effect) if return_effect else pvalues
 
 
 # Restricted-model frequencies of the refinement test (``min(REFINE_Z_FEATURES, n / 4)``): the
@@ -122,6 +128,7 @@ def refine_edges(
     bandwidth: float | None = None,
     generator: torch.Generator | int | None = None,
     block_features: int | None = None,
+    min_effect: float = 0.0,
 ) -> torch.Tensor:
     """The kept edges ``keep`` ``[M + N, M]`` that stay dependent given the target's other kept parents.
 
@@ -132,7 +139,9 @@ def refine_edges(
     non-parent is independent of the target given any superset of the target's parents, so an edge
     removed here was not needed if the first level kept every parent; a true parent stays dependent
     given the others. Only removes edges (the result is a subset of ``keep``); after a first level
-    with ``test="marginal"`` it is still a conditional test, on the kept parents.
+    with ``test="marginal"`` it is still a conditional test, on the kept parents. With
+    ``min_effect > 0`` an edge must also have an effect size of at least ``min_effect`` (see
+    :func:`discover`).
 
     The other arguments are those of :func:`discover`.
     """
@@ -141,10 +150,12 @@ def refine_edges(
     rows = layout.num_state + layout.num_action
     sets = {(i, j): [q for q in range(rows) if keep[q, j] and q != i]
             for i, j in torch.nonzero(keep).tolist()}
-    pvalues = regression_pvalues(obs, act, nxt, layout, test="conditional", mask=keep, num_features=num_features,
-                                 z_features=z_features, ridge=ridge, bandwidth=bandwidth, generator=generator,
-                                 conditioning="all", block_features=block_features, sets=sets)
-    return keep & (pvalues < eta)
+    pvalues, effect = regression_pvalues(obs, act, nxt, layout, test="conditional", mask=keep,
+                                         num_features=num_features, z_features=z_features, ridge=ridge,
+                                         bandwidth=bandwidth, generator=generator, conditioning="all",
+                                         block_features=block_features, sets=sets, return_effect=True)
+    kept = keep & (pvalues < eta)
+    return kept & (effect >= min_effect) if min_effect else kept
 
 
 def discover(
@@ -172,6 +183,7 @@ def discover(
     rare_events: str | None = None,
     rare_data: TensorDictBase | None = None,
     rare_slack: float = 0.0,
+    min_effect: float = 0.0,
 ) -> CausalGraph:
     """Estimates the transition causal graph from a batch of transitions.
 
@@ -278,6 +290,17 @@ def discover(
             15 / 1, 11 / 0, 15 / 0; without slack 0 / 0 up to 5 hits (README, "Rare events with
             continuous nodes").
 
+        min_effect (float): with the regression test (pairs that involve a continuous node), an
+            edge must also have an *effect size* of at least ``min_effect``: the estimated share of
+            the target's variance (per standardised column) that the source explains beyond the
+            conditioning set on held-out samples (``regression_pvalues(..., return_effect=True)``),
+            at the first level and in ``refine``; the rare-event columns of ``rare_events="test"``
+            and the chi-square pairs are not affected. ``p < eta`` says that there is a dependence;
+            on deterministic dynamics (Crash) any misfit of the restricted model is a "dependence"
+            that a correlated non-parent can explain, with n = 2000 at p far below ``eta`` but with
+            a tiny effect. Default 0 (off: the paper's rule). Measured on Crash (README,
+            "Discovery", "Effect sizes").
+
     Tests. All-categorical layouts use the chi-square tests of
     :mod:`~torchrl_grader.discovery.independence` (unchanged). Any pair that involves a continuous
     node (source, target or conditioning set) uses the cross-fitted ridge regression test of
@@ -324,16 +347,25 @@ def discover(
     if refine and layout.all_categorical and categorical_pairs == "chi2":
         raise ValueError("refine needs the regression test: an all-categorical layout uses the chi-square "
                          "test unless categorical_pairs='regression' (screening is its order-1 step).")
-    pvalues = independence_pvalues(
+    if (not isinstance(min_effect, (int, float)) or isinstance(min_effect, bool) or not math.isfinite(min_effect)
+            or min_effect < 0):
+        raise ValueError(f"min_effect must be a finite number >= 0, got {min_effect!r}.")
+    if min_effect and layout.all_categorical and categorical_pairs == "chi2":
+        raise ValueError("min_effect needs the regression test: an all-categorical layout uses the chi-square "
+                         "test unless categorical_pairs='regression'.")
+    pvalues, effect = independence_pvalues(
         data, layout, test=test, statistic=statistic, correction=correction, min_samples=min_samples,
         categorical_pairs=categorical_pairs, num_features=num_features, z_features=z_features, folds=folds,
         ridge=ridge, bandwidth=bandwidth, generator=generator, conditioning=conditioning,
-        block_features=block_features,
+        block_features=block_features, return_effect=True,
     )
     keep = pvalues < eta
+    if min_effect:
+        keep &= effect >= min_effect
     if refine:
         keep = refine_edges(data, layout, keep, eta=eta, num_features=num_features, ridge=ridge,
-                            bandwidth=bandwidth, generator=generator, block_features=block_features)
+                            bandwidth=bandwidth, generator=generator, block_features=block_features,
+                            min_effect=min_effect)
     if not isinstance(min_informative, int) or isinstance(min_informative, bool) or min_informative < 0:
         raise ValueError(f"min_informative must be an int >= 0, got {min_informative!r}.")
     if min_informative and not (screening or interactions) and not layout.all_categorical:

@@ -168,7 +168,8 @@ def regression_pvalues(
     conditioning: str = "target",
     block_features: int | None = None,
     sets: dict[tuple[int, int], list[int]] | None = None,
-) -> torch.Tensor:
+    return_effect: bool = False,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """p-values of "source_t independent of target_{t+1} given the conditioning set" for every pair.
 
     Works for any mix of node kinds (see the module docstring for the test and its calibration).
@@ -206,9 +207,15 @@ def regression_pvalues(
             for every tested pair (rows of the adjacency, not containing the pair's source); they
             replace the rule of ``conditioning``, whose feature defaults still apply. Used by
             ``discover(refine=True)`` to condition each kept edge on the target's other kept parents.
+        return_effect (bool): also return each pair's *effect size*: the estimated reduction of
+            the held-out mean squared error that the source brings, ``mean(S) / width`` with the
+            statistic ``S`` of the module docstring and the target's width (its columns are
+            standardised, so the effect is the fraction of the target's variance, per column, that
+            the source explains beyond the conditioning set). 0 for untested pairs.
 
     Returns:
-        float64 tensor ``[M + N, M]`` of p-values.
+        float64 tensor ``[M + N, M]`` of p-values; with ``return_effect`` the pair
+        ``(pvalues, effect)``.
 
     Examples:
         >>> import torch
@@ -251,8 +258,9 @@ def regression_pvalues(
     cond = conditioning_sets(layout, test, conditioning) if sets is None else _check_sets(sets, mask, m + na)
     pairs = [(i, j) for i, j in torch.nonzero(mask).tolist() if informative[i] and bool(nxt[j].abs().sum() > 0)]
     pvalues = torch.ones(m + na, m, dtype=torch.float64)
+    effect = torch.zeros(m + na, m, dtype=torch.float64)
     if not pairs:
-        return pvalues
+        return (pvalues, effect) if return_effect else pvalues
     dx = max(sources[i].shape[1] for i, _ in pairs)
     dz = max([sum(sources[c].shape[1] for c in cond[p]) for p in pairs] + [1])
     dy = max(nxt[j].shape[1] for _, j in pairs)
@@ -331,12 +339,14 @@ def regression_pvalues(
                 if kb:
                     extra[k, :, dx + d:] = block[i]
             if held is None:
-                stats = _loo_pvalues(fit, extra, y)
+                s = _loo_pvalues(fit, extra, y, return_s=True)
             else:
-                stats = _cross_fitted_pvalues(restricted, extra.expand(c, -1, -1), y, held, ridge)
+                s = _cross_fitted_pvalues(restricted, extra.expand(c, -1, -1), y, held, ridge, return_s=True)
+            stats, mean_s = _studentised_pvalues(s, n), s.mean(1)
             for k, (i, j) in enumerate(chunk):
                 pvalues[i, j] = stats[k]
-    return pvalues
+                effect[i, j] = mean_s[k] / nxt[j].shape[1]
+    return (pvalues, effect) if return_effect else pvalues
 
 
 def _check_sets(sets, mask: torch.Tensor, rows: int) -> dict[tuple[int, int], list[int]]:
@@ -352,7 +362,7 @@ def _check_sets(sets, mask: torch.Tensor, rows: int) -> dict[tuple[int, int], li
     return out
 
 
-def _cross_fitted_pvalues(a, b, y, held, ridge: float) -> torch.Tensor:
+def _cross_fitted_pvalues(a, b, y, held, ridge: float, return_s: bool = False) -> torch.Tensor:
     """One-sided p-values ``[pairs]`` of the studentised held-out statistic ``<r, delta>``.
 
     ``a``: shared restricted design ``[n, fa]``; ``b``: per-pair extra columns ``[P, n, fb]``;
@@ -392,7 +402,7 @@ def _cross_fitted_pvalues(a, b, y, held, ridge: float) -> torch.Tensor:
         delta = (bh.to(f64) - ah64 @ gamma) @ beta_b
         resid = yh.to(f64) - ah64 @ beta_r
         s[:, idx] = (resid * delta).sum(-1)
-    return _studentised_pvalues(s, n)
+    return s if return_s else _studentised_pvalues(s, n)
 
 
 def _loo_restricted(a: torch.Tensor, ridge: float):
@@ -433,7 +443,7 @@ def _gram(a: torch.Tensor, block: int = 192) -> torch.Tensor:
     return out
 
 
-def _loo_pvalues(restricted, b, y) -> torch.Tensor:
+def _loo_pvalues(restricted, b, y, return_s: bool = False) -> torch.Tensor:
     """:func:`_cross_fitted_pvalues` with ``n`` folds of one sample (leave-one-out), in closed form.
 
     ``restricted``: :func:`_loo_restricted` of the shared design ``A``; ``b``: per-pair extra columns
@@ -485,7 +495,8 @@ def _loo_pvalues(restricted, b, y) -> torch.Tensor:
     one_hk = (one_h - k).clamp_min(1e-12)
     r = e / one_h[..., None]
     delta = g / one_hk[..., None] - e * (k / (one_h * one_hk))[..., None]
-    return _studentised_pvalues((r * delta).sum(-1), n)
+    s = (r * delta).sum(-1)  # [p, n]: the statistic S_i of every pair and sample
+    return s if return_s else _studentised_pvalues(s, n)
 
 
 def _studentised_pvalues(s: torch.Tensor, n: int) -> torch.Tensor:

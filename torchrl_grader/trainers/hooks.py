@@ -65,6 +65,9 @@ class CausalDiscoveryHook(TrainerHookBase):
             window of 2000 holds only the last ~67 Crash episodes' hits).
         rare_slack (float): ``discover``'s level for rare targets with too few events to reach
             ``eta`` (a multiple of the attainable p-value). Default 0 (off).
+        min_effect (float): ``discover``'s smallest effect size of a regression-tested edge (the
+            share of the target's variance the source explains beyond the conditioning set).
+            Default 0 (off).
 
     Examples:
         >>> import torch
@@ -106,6 +109,7 @@ class CausalDiscoveryHook(TrainerHookBase):
         rare_events: str | None = None,
         rare_pool: str = "window",
         rare_slack: float = 0.0,
+        min_effect: float = 0.0,
     ):
         if every_episodes < 1:
             raise ValueError(f"every_episodes must be >= 1, got {every_episodes}.")
@@ -122,6 +126,7 @@ class CausalDiscoveryHook(TrainerHookBase):
         self.rare_events = rare_events
         self.rare_pool = rare_pool
         self.rare_slack = rare_slack
+        self.min_effect = min_effect
         self.every_episodes = every_episodes
         self.window = window
         self.eta = eta
@@ -166,7 +171,7 @@ class CausalDiscoveryHook(TrainerHookBase):
                             conditioning=self.conditioning, interactions=self.interactions, refine=self.refine,
                             rare_events=self.rare_events,
                             rare_data=self.older() if self.rare_pool == "buffer" else None,
-                            rare_slack=self.rare_slack)
+                            rare_slack=self.rare_slack, min_effect=self.min_effect)
         self.graph.update_(estimate)
         self.num_discoveries += 1
         metrics: dict[str, float] = {"graph_edges": float(self.graph.num_edges), "discovery_samples": float(data.numel())}
