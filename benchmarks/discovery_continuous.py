@@ -25,6 +25,7 @@ call of ``discover``, then one timed call; FCIT is timed once.
     python benchmarks/discovery_continuous.py --env crash --transitions 2000 --seeds 2
     python benchmarks/discovery_continuous.py --env crash --transitions 2000 --seeds 2 --conditioning all --refine
     python benchmarks/discovery_continuous.py --env crash --seeds 3 --seed-offset 4 --conditioning all --refine
+    python benchmarks/discovery_continuous.py --env crash --seeds 7 --conditioning all --refine --min-informative 100 --min-effect 1e-4 --no-fcit
 """
 from __future__ import annotations
 
@@ -145,8 +146,12 @@ def main():
     p.add_argument("--min-informative", type=int, default=0,
                    help="ours with discover(min_informative=K): rare categorical targets (Crash's collision "
                         "node) tested with the small conditioning sets (rare_events='test', the Crash preset: 100)")
+    p.add_argument("--min-effect", type=float, default=0.0,
+                   help="ours with discover(min_effect=TAU): regression-tested edges also need that effect size")
+    p.add_argument("--no-fcit", action="store_true", help="ours only (SHD and time; no FCIT run)")
     args = p.parse_args()
-    _import_fcit()
+    if not args.no_fcit:
+        _import_fcit()
     torch.set_num_threads(args.threads)
     runs = []
     if args.env == "crash":
@@ -166,26 +171,35 @@ def main():
     pairs = (layout.num_state + layout.num_action) * layout.num_state
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {layout!r}; {runs[0][0].numel()} transitions, "
           f"{pairs} candidate edges, eta={args.eta}, conditioning={args.conditioning}, refine={args.refine}, "
-          f"min_informative={args.min_informative}, "
+          f"min_informative={args.min_informative}, min_effect={args.min_effect:g}, "
           f"{len(runs)} data sets")
     print(f"{'set':>3s} {'true':>5s} {'ours s':>8s} {'fcit s':>8s} {'ratio':>7s} {'SHD ours':>9s} {'SHD fcit':>9s} {'fcit NaN':>8s}"
           + (f" {'SHD 1st':>8s}" if args.refine else ""))
     totals = np.zeros(4)
     for k, (data, lay, true) in enumerate(runs, start=0 if args.data else args.seed_offset):
-        kw = dict(eta=args.eta, conditioning=args.conditioning, refine=args.refine, min_informative=args.min_informative)
+        kw = dict(eta=args.eta, conditioning=args.conditioning, refine=args.refine, min_informative=args.min_informative,
+                  min_effect=args.min_effect)
         discover(data, lay, **kw)  # warm-up
         t = time.perf_counter()
         ours = discover(data, lay, **kw)
         t_ours = time.perf_counter() - t
-        theirs, t_fcit, nans = fcit_graph(data, lay, args.eta, conditioning=args.conditioning)
-        s_ours, s_fcit = ours.metrics(true)["shd"], theirs.metrics(true)["shd"]
+        if args.no_fcit:
+            theirs, t_fcit, nans = None, float("nan"), 0
+        else:
+            theirs, t_fcit, nans = fcit_graph(data, lay, args.eta, conditioning=args.conditioning)
+        s_ours = ours.metrics(true)["shd"]
+        s_fcit = theirs.metrics(true)["shd"] if theirs is not None else -1
         totals += (t_ours, t_fcit, s_ours, s_fcit)
-        first = (f" {discover(data, lay, eta=args.eta, conditioning=args.conditioning).metrics(true)['shd']:8d}"
+        first = (f" {discover(data, lay, eta=args.eta, conditioning=args.conditioning, min_effect=args.min_effect).metrics(true)['shd']:8d}"
                  if args.refine else "")
-        print(f"{k:3d} {true.num_edges:5d} {t_ours:8.3f} {t_fcit:8.2f} {t_fcit / t_ours:6.0f}x {s_ours:9d} {s_fcit:9d} {nans:8d}"
-              + first)
-    print(f"total: ours {totals[0]:.2f} s, fcit {totals[1]:.1f} s, speed ratio {totals[1] / totals[0]:.0f}x; "
-          f"mean SHD ours {totals[2] / len(runs):.2f}, fcit {totals[3] / len(runs):.2f}")
+        fcit_cols = (f"{'-':>8s} {'-':>7s} {s_ours:9d} {'-':>9s} {'-':>8s}" if args.no_fcit else
+                     f"{t_fcit:8.2f} {t_fcit / t_ours:6.0f}x {s_ours:9d} {s_fcit:9d} {nans:8d}")
+        print(f"{k:3d} {true.num_edges:5d} {t_ours:8.3f} " + fcit_cols + first)
+    if args.no_fcit:
+        print(f"total: ours {totals[0]:.2f} s; mean SHD ours {totals[2] / len(runs):.2f} (no FCIT run)")
+    else:
+        print(f"total: ours {totals[0]:.2f} s, fcit {totals[1]:.1f} s, speed ratio {totals[1] / totals[0]:.0f}x; "
+              f"mean SHD ours {totals[2] / len(runs):.2f}, fcit {totals[3] / len(runs):.2f}")
 
 
 if __name__ == "__main__":
