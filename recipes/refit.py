@@ -130,7 +130,10 @@ def refit(run_dir, *, graph: str = "discovered", true_columns=(), discovered_col
     loss_module = CausalWorldModelLoss(model)
     optimizer = torch.optim.Adam(model.param_groups(cfg.model.lr))
     per_batch = int(cfg.model.get("event_replay", 0) or 0)
-    events = EventReplayHook(buffer, layout, goal_nodes, per_batch=per_batch) if per_batch and goal_nodes else None
+    events = None
+    if per_batch and goal_nodes:
+        events = EventReplayHook(buffer, layout, goal_nodes, per_batch=per_batch)
+        events.refresh()  # index the loaded buffer's events (the trainer does this before each fit)
     start = time.perf_counter()
     first = None
     for step in range(steps):

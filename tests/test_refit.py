@@ -64,3 +64,28 @@ def test_refit_fits_on_the_run_buffer_and_tests_reproducibly(tmp_path):
         refit.refit(tmp_path, graph="nope.json", **kw)
     with pytest.raises(FileNotFoundError, match="checkpoint.keep=true"):
         refit.refit(tmp_path, checkpoint=tmp_path / "missing.pt", **kw)
+
+
+def test_refit_replays_the_goal_events_of_the_loaded_buffer(tmp_path):
+    # The Crash preset appends goal events to every batch (model.event_replay); the hook's event
+    # index must be built from the loaded buffer, or the refit model never sees a hit.
+    from discovery_continuous import crash_transitions
+    from omegaconf import OmegaConf
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    from torchrl_grader.trainers import RunCheckpoint
+
+    cfg = compose_config(["+experiment=crash", "model.hidden_size=8", "planner.num_candidates=16", "planner.horizon=3",
+                          "model.batch_size=32"])
+    OmegaConf.save(cfg, tmp_path / "config.yaml")
+    data, layout, _ = crash_transitions(1000, seed=2)
+    sl = layout.state_slices()[layout.state_names.index("crash0")]
+    hits = int((data["observation"][:, sl].argmax(-1) != data["next", "observation"][:, sl].argmax(-1)).sum())
+    assert hits > 0
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.model.buffer_size), batch_size=cfg.model.batch_size)
+    rb.extend(data)
+    RunCheckpoint(tmp_path / "copy.pt").save({"trainer": {"replay_buffer": {"replay_buffer": rb.state_dict()}}})
+    out = refit.refit(tmp_path, graph="true", checkpoint=tmp_path / "copy.pt", steps=3, episodes=1, progress=False)
+    assert out["buffer_transitions"] == 1000 and out["goal_events"] == hits
+    with pytest.raises(ValueError, match="graph_mode=discovered"):
+        refit.refit(tmp_path, graph="discovered", checkpoint=tmp_path / "copy.pt", steps=3, episodes=1, progress=False)
