@@ -23,6 +23,19 @@ def compose_config(overrides, name: str = "grader"):
         return compose(name, overrides=overrides)
 
 
+def train_tiny_kept_run(run_dir, episodes: int = 8):
+    """Trains GRADER on Chemistry for ``episodes`` episodes at a tiny budget into ``run_dir``, keeping
+    its last periodic checkpoint (``checkpoint.keep=true``, a save every 2 batches); returns the
+    recipe module."""
+    recipe = load_recipe("grader")
+    recipe.train(compose_config([
+        f"train_episodes={episodes}", "eval.every_episodes=4", "eval.episodes=2", "eval.final_episodes=4",
+        "planner.num_candidates=64", "discovery.every_episodes=4", "model.max_optim_steps=8",
+        "progress_bar=false", "logger.wandb=false", "checkpoint.every_batches=2", "checkpoint.keep=true",
+        f"run_dir={run_dir}"]))
+    return recipe
+
+
 def random_batch(layout, b, seed=0):
     """``[observation, action]``: ``b`` random flat rows of ``layout`` (one-hot categorical nodes,
     standard-normal continuous ones), from a fixed seed."""

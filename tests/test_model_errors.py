@@ -4,7 +4,7 @@ import sys
 
 import pytest
 import torch
-from recipe_utils import ROOT, compose_config, load_recipe
+from recipe_utils import ROOT, load_recipe, train_tiny_kept_run
 
 from torchrl_grader import Node, NodeLayout
 from torchrl_grader.modules import NodeWorldModelBase
@@ -49,12 +49,7 @@ def test_one_step_errors_separate_events_from_the_rest_and_split_them_by_a_sourc
 
 
 def test_a_run_leaves_its_final_model_and_model_errors_replays_it(tmp_path):
-    recipe = load_recipe("grader")
-    tiny = ["train_episodes=8", "eval.every_episodes=4", "eval.episodes=2", "eval.final_episodes=4",
-            "planner.num_candidates=64", "discovery.every_episodes=4", "model.max_optim_steps=8",
-            "progress_bar=false", "logger.wandb=false", "checkpoint.every_batches=2", "checkpoint.keep=true",
-            f"run_dir={tmp_path}"]
-    recipe.train(compose_config(tiny))
+    recipe = train_tiny_kept_run(tmp_path)
     saved = torch.load(tmp_path / "model.pt", weights_only=True)
     assert saved["train_episodes"] == 8
     cfg = recipe.OmegaConf.load(tmp_path / "config.yaml")

@@ -1,6 +1,6 @@
 import pytest
 import torch
-from recipe_utils import compose_config, load_recipe
+from recipe_utils import compose_config, load_recipe, train_tiny_kept_run
 
 from torchrl_grader import CausalGraph, Node, NodeLayout
 
@@ -37,12 +37,7 @@ def test_refit_graph_swaps_exactly_the_named_columns():
 
 
 def test_refit_fits_on_the_run_buffer_and_tests_reproducibly(tmp_path):
-    recipe = load_recipe("grader")
-    tiny = ["train_episodes=6", "eval.every_episodes=6", "eval.episodes=1", "eval.final_episodes=2",
-            "planner.num_candidates=32", "discovery.every_episodes=3", "model.max_optim_steps=4",
-            "progress_bar=false", "logger.wandb=false", "checkpoint.every_batches=2", "checkpoint.keep=true",
-            f"run_dir={tmp_path}"]
-    recipe.train(compose_config(tiny))
+    recipe = train_tiny_kept_run(tmp_path)
     state = recipe.RunCheckpoint(tmp_path / "checkpoint.pt").load()
     stored = state["trainer"]["replay_buffer"]["replay_buffer"]["_storage"]
     kw = dict(steps=30, episodes=2, progress=False)
