@@ -280,3 +280,26 @@ def test_discovery_hook_passes_the_interaction_search_on():
         graph = CausalGraph.full(layout)
         CausalDiscoveryHook(rb, graph, window=len(data), interactions=flag).run_discovery()
         assert (("row", "door") in graph.edges()) is flag
+
+
+@pytest.mark.parametrize("kind", ["categorical", "continuous"])
+def test_discover_on_a_layout_without_action_nodes(kind):
+    # Two state nodes that swap values every step, no action node (zero-width action): the swap edges
+    # are found and nothing else (the action tensor of width 0 once failed in a reshape).
+    n = 600
+    g = torch.Generator().manual_seed(0)
+    if kind == "categorical":
+        layout = NodeLayout([Node("a", 3), Node("b", 3)], [])
+        a, b = (torch.nn.functional.one_hot(torch.randint(0, 3, (n,), generator=g), 3).float() for _ in range(2))
+        nxt = torch.cat([b, a], -1)
+        tests = [dict(test="marginal"), dict(test="conditional")]
+    else:
+        layout = NodeLayout([Node("a", 1, kind="continuous"), Node("b", 1, kind="continuous")], [])
+        a, b = torch.randn(n, 1, generator=g), torch.randn(n, 1, generator=g)
+        nxt = torch.cat([b + 0.1 * torch.randn(n, 1, generator=g), a], -1)
+        tests = [dict(), dict(conditioning="all", refine=True)]
+    data = TensorDict({"observation": torch.cat([a, b], -1), "action": torch.zeros(n, 0),
+                       ("next", "observation"): nxt}, [n])
+    for kwargs in tests:
+        graph = discover(data, layout, **kwargs)
+        assert graph.adjacency.tolist() == [[False, True], [True, False]], kwargs

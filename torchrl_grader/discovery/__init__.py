@@ -26,6 +26,12 @@ RARE_EVENTS = ("test", "keep")
 DEFAULT_TEST = "conditional"
 
 
+def _rows(x: torch.Tensor) -> torch.Tensor:
+    """``x`` as a 2-d ``[rows, width]`` tensor; unlike ``reshape(-1, width)`` also for width 0 (a layout
+    without action nodes)."""
+    return x.reshape(math.prod(x.shape[:-1]), x.shape[-1])
+
+
 def independence_pvalues(
     data: TensorDictBase,
     layout: NodeLayout,
@@ -66,7 +72,7 @@ def independence_pvalues(
     act = data.get("action")
     nxt = data.get(("next", "observation"))
     layout.check_widths(obs, act, nxt)
-    obs, act, nxt = (x.reshape(-1, x.shape[-1]).cpu() for x in (obs, act, nxt))
+    obs, act, nxt = (_rows(x).cpu() for x in (obs, act, nxt))
     n = obs.shape[0]
     if n < min_samples:
         raise ValueError(
@@ -145,7 +151,7 @@ def refine_edges(
 
     The other arguments are those of :func:`discover`.
     """
-    obs, act, nxt = (data.get(k).reshape(-1, data.get(k).shape[-1]).cpu()
+    obs, act, nxt = (_rows(data.get(k)).cpu()
                      for k in ("observation", "action", ("next", "observation")))
     rows = layout.num_state + layout.num_action
     sets = {(i, j): [q for q in range(rows) if keep[q, j] and q != i]
@@ -384,7 +390,7 @@ def discover(
         if not layout.all_categorical or test != "conditional":
             raise ValueError("screening, min_informative and interactions need an all-categorical layout and "
                              "test='conditional'.")
-        obs, act, nxt = (data.get(k).reshape(-1, data.get(k).shape[-1]).cpu()
+        obs, act, nxt = (_rows(data.get(k)).cpu()
                          for k in ("observation", "action", ("next", "observation")))
         added = torch.zeros_like(keep)
         if interactions:
@@ -425,7 +431,7 @@ def rare_event_edges(data: TensorDictBase, layout: NodeLayout, min_events: int) 
         >>> rare_event_edges(data, layout, 10)[:, 1].tolist()  # hit's column; hit itself is constant
         [True, False, True]
     """
-    obs, act, nxt = (data.get(k).reshape(-1, data.get(k).shape[-1]) for k in ("observation", "action", ("next", "observation")))
+    obs, act, nxt = (_rows(data.get(k)) for k in ("observation", "action", ("next", "observation")))
     m = layout.num_state
     varies = []
     for flat, nodes in ((obs, layout.state), (act, layout.action)):
@@ -451,7 +457,7 @@ def rare_event_edges(data: TensorDictBase, layout: NodeLayout, min_events: int) 
 
 
 def _flat(data: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    return tuple(data.get(k).reshape(-1, data.get(k).shape[-1]).cpu()
+    return tuple(_rows(data.get(k)).cpu()
                  for k in ("observation", "action", ("next", "observation")))
 
 
