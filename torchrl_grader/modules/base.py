@@ -93,6 +93,30 @@ class NodeWorldModelBase(TensorDictModuleBase):
         self.register_buffer("_out_valid", out_valid, persistent=False)
         self._obs_runs = _runs(layout.state)
         self._act_runs = _runs(layout.action)
+        self._has_continuous = any(not nd.is_categorical for nd in layout.state + layout.action)
+        # Continuous-node normalization (``set_normalization``; identity until it is called):
+        # inputs ``x * in_scale + in_shift`` (1 and 0 on categorical dims, so one-hot blocks stay
+        # one-hot), and for continuous targets the mean is ``current + out_scale * raw`` (a residual
+        # on the node's current value) and the log-std ``raw + log(out_scale)`` (``out_shift``).
+        # Persistent, so ``model.pt`` and checkpoints carry them.
+        m, o = layout.num_state, self._o
+        self.register_buffer("normalized", torch.zeros((), dtype=torch.bool))
+        self.register_buffer("in_scale_obs", torch.ones(layout.state_dim))
+        self.register_buffer("in_shift_obs", torch.zeros(layout.state_dim))
+        self.register_buffer("in_scale_act", torch.ones(layout.action_dim))
+        self.register_buffer("in_shift_act", torch.zeros(layout.action_dim))
+        self.register_buffer("out_scale", torch.ones(m, o))
+        self.register_buffer("out_shift", torch.zeros(m, o))
+        # Where each continuous target's mean entry reads its current value in the flat observation
+        # (``state_dim``, a zero pad column, for every other entry).
+        cur = torch.full((m, o), layout.state_dim, dtype=torch.long)
+        mean_col = torch.zeros(m, o, dtype=torch.bool)
+        for j, (nd, sl) in enumerate(zip(layout.state, layout.state_slices())):
+            if not nd.is_categorical:
+                cur[j, :nd.size] = torch.arange(sl.start, sl.stop)
+                mean_col[j, :nd.size] = True
+        self.register_buffer("_norm_current", cur, persistent=False)
+        self.register_buffer("_norm_mean", mean_col, persistent=False)
 
     @property
     def out_width(self) -> int:
@@ -119,6 +143,107 @@ class NodeWorldModelBase(TensorDictModuleBase):
         may carry extra keys such as an environment index), so a model may use what it cached
         there. Keys must start with ``"loss_"``."""
         return {}
+
+    _NORMALIZATION = ("normalized", "in_scale_obs", "in_shift_obs", "in_scale_act", "in_shift_act",
+                      "out_scale", "out_shift")
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                              error_msgs):
+        # State dicts saved before continuous-node normalization existed have none of its buffers:
+        # they load as an unnormalized model (what they were), not as an error.
+        absent = [prefix + k for k in self._NORMALIZATION if prefix + k not in state_dict]
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                                      error_msgs)
+        if len(absent) == len(self._NORMALIZATION):
+            for k in absent:
+                if k in missing_keys:
+                    missing_keys.remove(k)
+
+    @property
+    def is_normalized(self) -> bool:
+        """Whether :meth:`set_normalization` has been called on a layout with continuous nodes."""
+        return self._has_continuous and bool(self.normalized)
+
+    @torch.no_grad()
+    def set_normalization(self, observation: torch.Tensor, action: torch.Tensor,
+                          next_observation: torch.Tensor, *, min_std: float = 1e-3) -> None:
+        """Normalize the continuous nodes by statistics of transitions ``[B, *]`` (e.g. the replay
+        buffer's): every continuous input dimension to zero mean and unit variance, and every
+        continuous target predicted as a residual, ``next = current + std(next - current) * raw``,
+        with its log-std shifted by ``log std(next - current)``. Standard practice for continuous
+        world models (PETS, MBPO): raw positions in metres saturate the encoders, and the change of
+        a state is easier to learn than the state. Categorical nodes are untouched, and so is
+        everything until this is called; call it again as data arrive (the recipe does before every
+        fit, ``model.normalize``). Standard deviations below ``min_std`` are raised to it (constant
+        dimensions). A layout without continuous nodes is left as it is. Every world model of the
+        project has it (GRADER's and the baselines'); how a model applies it: :meth:`normalize_inputs`
+        and :meth:`denormalize_params` (GRADER's model adds the residual only to a target that reads
+        its own value, which GRADER's graphs always let it).
+
+        Examples:
+            >>> import torch
+            >>> from torchrl_grader import CausalGraph, CausalWorldModel, Node, NodeLayout
+            >>> layout = NodeLayout([Node("x", 2, "continuous")], [Node("u", 1, "continuous")])
+            >>> model = CausalWorldModel(layout, CausalGraph.full(layout), hidden_size=8)
+            >>> obs, act = 100 + 10 * torch.randn(64, 2), torch.randn(64, 1)
+            >>> model.set_normalization(obs, act, obs + act)
+            >>> bool(model.normalized), model.in_shift_obs.shape
+            (True, torch.Size([2]))
+        """
+        lay = self.layout
+        if not self._has_continuous:
+            return
+        for name, x, width in (("observation", observation, lay.state_dim), ("action", action, lay.action_dim),
+                               ("next_observation", next_observation, lay.state_dim)):
+            if x.ndim != 2 or x.shape[-1] != width:
+                raise ValueError(f"set_normalization: {name} must be [B, {width}], got {tuple(x.shape)}.")
+            if x.shape[0] < 2:
+                raise ValueError(f"set_normalization needs at least 2 transitions, got {x.shape[0]}.")
+        dev = self.in_scale_obs.device
+        observation, action, next_observation = (t.to(dev, torch.float32) for t in (observation, action, next_observation))
+        for nodes, x, scale, shift in ((lay.state, observation, self.in_scale_obs, self.in_shift_obs),
+                                       (lay.action, action, self.in_scale_act, self.in_shift_act)):
+            start = 0
+            for nd in nodes:
+                if not nd.is_categorical:
+                    block = x[:, start:start + nd.size]
+                    std = block.std(0).clamp_min(min_std)
+                    scale[start:start + nd.size] = 1.0 / std
+                    shift[start:start + nd.size] = -block.mean(0) / std
+                start += nd.size
+        start = 0
+        for j, nd in enumerate(lay.state):
+            if not nd.is_categorical:
+                d = nd.size
+                std = (next_observation[:, start:start + d] - observation[:, start:start + d]).std(0).clamp_min(min_std)
+                self.out_scale[j, :d] = std
+                self.out_shift[j, d:2 * d] = std.log()
+            start += nd.size
+        self.normalized.fill_(True)
+
+    def normalize_inputs(self, observation: torch.Tensor, action: torch.Tensor | None = None):
+        """``(observation, action)`` with their continuous dims standardised (unchanged before
+        :meth:`set_normalization`); ``action`` may be ``None``."""
+        if not self.is_normalized:
+            return observation, action
+        observation = torch.addcmul(self.in_shift_obs, observation, self.in_scale_obs)
+        if action is not None:
+            action = torch.addcmul(self.in_shift_act, action.to(observation.dtype), self.in_scale_act)
+        return observation, action
+
+    def denormalize_params(self, params: torch.Tensor, observation: torch.Tensor,
+                           residual: torch.Tensor | None = None) -> torch.Tensor:
+        """Prediction parameters ``[..., B, M, O]`` of a network that read :meth:`normalize_inputs`,
+        in the data's units: continuous means ``current + out_scale * raw``, log-stds
+        ``raw + out_shift``; logits unchanged. ``observation`` is the raw flat observation ``[B, D]``;
+        ``residual`` (``[M]`` bool, default all) says which targets add their current value.
+        Identity before :meth:`set_normalization`."""
+        if not self.is_normalized:
+            return params
+        mask = self._norm_mean if residual is None else self._norm_mean & residual[:, None]
+        current = torch.nn.functional.pad(observation, (0, 1))[:, self._norm_current]  # [B, M, O]
+        current = current * mask.to(params.dtype)
+        return torch.addcmul(self.out_shift + current, params, self.out_scale)
 
     def param_groups(self, lr: float) -> list[dict]:
         """Optimizer parameter groups (the recipe builds one Adam from them). A model with parts

@@ -171,28 +171,7 @@ class CausalWorldModel(NodeWorldModelBase):
         )
         starts = torch.tensor([0] + [nd.size for nd in layout.state[:-1]], dtype=torch.long).cumsum(0)
         self.register_buffer("_obs_start", starts[None, :], persistent=False)
-        # Continuous-node normalization (``set_normalization``; identity until it is called):
-        # inputs ``x * in_scale + in_shift`` (1 and 0 on categorical dims, so one-hot blocks stay
-        # one-hot), and for continuous targets the mean is ``current + out_scale * raw`` (a
-        # residual on the node's own value when it reads it) and the log-std ``raw + log(out_scale)``.
-        # Persistent, so ``model.pt`` and checkpoints carry them.
-        self.register_buffer("normalized", torch.zeros((), dtype=torch.bool))
-        self.register_buffer("in_scale_obs", torch.ones(layout.state_dim))
-        self.register_buffer("in_shift_obs", torch.zeros(layout.state_dim))
-        self.register_buffer("in_scale_act", torch.ones(layout.action_dim))
-        self.register_buffer("in_shift_act", torch.zeros(layout.action_dim))
-        self.register_buffer("out_scale", torch.ones(m, self._o))
-        self.register_buffer("out_shift", torch.zeros(m, self._o))
-        # Where each continuous target's mean column reads its current value in the flat
-        # observation (``state_dim``: a zero pad column, for every other entry).
-        cur = torch.full((m, self._o), layout.state_dim, dtype=torch.long)
-        mean_col = torch.zeros(m, self._o, dtype=torch.bool)
-        for j, nd in enumerate(layout.state):
-            if not nd.is_categorical:
-                cur[j, :nd.size] = int(starts[j]) + torch.arange(nd.size)
-                mean_col[j, :nd.size] = True
-        self.register_buffer("_cur_index", cur, persistent=False)
-        self.register_buffer("_mean_col", mean_col, persistent=False)
+        # Continuous-node normalization: NodeWorldModelBase (set_normalization, its buffers).
         self._structure_cache: tuple | None = None
         self._table_cache: tuple | None = None
         self._weights_cache: dict = {}
@@ -413,96 +392,22 @@ class CausalWorldModel(NodeWorldModelBase):
                     conts.append(nn.functional.pad(block, (0, self._dc - size)))
         return rows, torch.cat(conts, -2)
 
-    _NORMALIZATION = ("normalized", "in_scale_obs", "in_shift_obs", "in_scale_act", "in_shift_act",
-                      "out_scale", "out_shift")
-
-    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
-                              error_msgs):
-        # State dicts saved before continuous-node normalization existed have none of its buffers:
-        # they load as an unnormalized model (what they were), not as an error.
-        absent = [prefix + k for k in self._NORMALIZATION if prefix + k not in state_dict]
-        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
-                                      error_msgs)
-        if len(absent) == len(self._NORMALIZATION):
-            for k in absent:
-                if k in missing_keys:
-                    missing_keys.remove(k)
-
-    @torch.no_grad()
-    def set_normalization(self, observation: torch.Tensor, action: torch.Tensor,
-                          next_observation: torch.Tensor, *, min_std: float = 1e-3) -> None:
-        """Normalize the continuous nodes by statistics of transitions ``[B, *]`` (e.g. the replay
-        buffer's): every continuous input dimension to zero mean and unit variance, and every
-        continuous target predicted as a residual, ``next = current + std(next - current) * raw``
-        (``current`` only when the target reads its own value, which GRADER's graphs always let it),
-        with its log-std shifted by ``log std(next - current)``. Standard practice for continuous
-        world models (PETS, MBPO): raw positions in metres saturate the ``tanh`` encoders, and the
-        change of a state is easier to learn than the state. Categorical nodes are untouched, and so
-        is everything until this is called; call it again as data arrive (the recipe does before
-        every fit). Standard deviations below ``min_std`` are raised to it (constant dimensions).
-        A layout without continuous nodes is left as it is.
-
-        Examples:
-            >>> import torch
-            >>> from torchrl_grader import CausalGraph, CausalWorldModel, Node, NodeLayout
-            >>> layout = NodeLayout([Node("x", 2, "continuous")], [Node("u", 1, "continuous")])
-            >>> model = CausalWorldModel(layout, CausalGraph.full(layout), hidden_size=8)
-            >>> obs, act = 100 + 10 * torch.randn(64, 2), torch.randn(64, 1)
-            >>> model.set_normalization(obs, act, obs + act)
-            >>> bool(model.normalized), model.in_shift_obs.shape
-            (True, torch.Size([2]))
-        """
-        lay = self.layout
-        if not self._src_cont:
-            return
-        for name, x, width in (("observation", observation, lay.state_dim), ("action", action, lay.action_dim),
-                               ("next_observation", next_observation, lay.state_dim)):
-            if x.ndim != 2 or x.shape[-1] != width:
-                raise ValueError(f"set_normalization: {name} must be [B, {width}], got {tuple(x.shape)}.")
-            if x.shape[0] < 2:
-                raise ValueError(f"set_normalization needs at least 2 transitions, got {x.shape[0]}.")
-        dev = self.in_scale_obs.device
-        observation, action, next_observation = (t.to(dev, torch.float32) for t in (observation, action, next_observation))
-        for nodes, x, scale, shift in ((lay.state, observation, self.in_scale_obs, self.in_shift_obs),
-                                       (lay.action, action, self.in_scale_act, self.in_shift_act)):
-            start = 0
-            for nd in nodes:
-                if not nd.is_categorical:
-                    block = x[:, start:start + nd.size]
-                    std = block.std(0).clamp_min(min_std)
-                    scale[start:start + nd.size] = 1.0 / std
-                    shift[start:start + nd.size] = -block.mean(0) / std
-                start += nd.size
-        start = 0
-        for j, nd in enumerate(lay.state):
-            if not nd.is_categorical:
-                d = nd.size
-                std = (next_observation[:, start:start + d] - observation[:, start:start + d]).std(0).clamp_min(min_std)
-                self.out_scale[j, :d] = std
-                self.out_shift[j, d:2 * d] = std.log()
-            start += nd.size
-        self.normalized.fill_(True)
-
     def forward_params(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Prediction parameters ``[*batch, M, O]`` (logits or mean/log-std, padded to ``O``)."""
         batch_shape = observation.shape[:-1]
         observation = observation.reshape(-1, observation.shape[-1])
         action = action.reshape(-1, action.shape[-1]).to(observation.dtype)
-        raw_observation, normalized = observation, bool(self.normalized) and bool(self._src_cont)
-        if normalized:
-            observation = torch.addcmul(self.in_shift_obs, observation, self.in_scale_obs)
-            action = torch.addcmul(self.in_shift_act, action, self.in_scale_act)
+        raw_observation = observation
+        observation, action = self.normalize_inputs(observation, action)
         structure = self._structure()
         rows, conts = self._source_values(observation, action)  # rows [B, S]
         rows, observation, inverse = self._dedup(rows, observation, conts, structure)
         out = self._params_from_rows(observation, rows, conts, structure)
         if inverse is not None:
             out = out.index_select(0, inverse)
-        if normalized:
-            own = self.graph.adjacency.diagonal().to(out.device)  # targets that read their own value
-            residual = nn.functional.pad(raw_observation, (0, 1))[:, self._cur_index]  # [B, M, O]
-            residual = residual * (self._mean_col & own[:, None]).to(out.dtype)
-            out = torch.addcmul(self.out_shift + residual, out, self.out_scale)
+        if self.is_normalized:
+            # residual only for targets that read their own value
+            out = self.denormalize_params(out, raw_observation, self.graph.adjacency.diagonal().to(out.device))
         return out.reshape(*batch_shape, self._m, self._o)
 
     def predict(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:

@@ -10,6 +10,7 @@ batch_size: 256
 buffer_size: 20000    # the paper's ICIL buffer (Stack / Chemistry); +experiment presets set GRADER's
 epochs: 20
 max_optim_steps: 64
+normalize: true       # continuous nodes: inputs standardised, outputs residual and scaled by buffer statistics (NodeWorldModelBase.set_normalization); no effect on categorical layouts
 num_envs: ${model.paper_num_envs[${env.name}]}   # training environments (recipe: round robin per episode)
 mine_hidden_size: ${model.hidden_size}           # the paper's MINE hiddens equal its MLP hiddens
 mine_lr: 0.0001

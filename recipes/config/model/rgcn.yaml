@@ -6,3 +6,4 @@ batch_size: 256
 buffer_size: 4000
 epochs: 20            # passes over the buffer after each collected batch (~ one episode)
 max_optim_steps: 64   # cap on gradient steps per batch (see README, "Protocol")
+normalize: true       # continuous nodes: inputs standardised, outputs residual and scaled by buffer statistics (NodeWorldModelBase.set_normalization); no effect on categorical layouts

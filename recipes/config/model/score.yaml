@@ -9,6 +9,7 @@ batch_size: 256
 buffer_size: 4000
 epochs: 20
 max_optim_steps: 64
+normalize: true       # continuous nodes: inputs standardised, outputs residual and scaled by buffer statistics (NodeWorldModelBase.set_normalization); no effect on categorical layouts
 mask_init: 1.0        # initial edge logit (probability 0.73)
 temperature: 1.0      # Gumbel-sigmoid temperature
 sparsity: ${model.paper_sparsity[${env.name}]}

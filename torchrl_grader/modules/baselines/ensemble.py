@@ -24,8 +24,10 @@ class EnsembleWorldModel(NodeWorldModelBase):
     :class:`~torchrl_grader.modules.NodeWorldModelBase` convention: ``K`` logits per categorical
     node, ``d`` means and ``d`` log-stds per continuous node. As in PETS, a continuous node's mean
     is predicted as a change of its current value (``s + delta``) and its log-std is bounded
-    smoothly to ``[LOG_STD_MIN, LOG_STD_MAX]``. Inputs are not normalised (the recipe's loop has
-    no step that could fit a normaliser to the data before training; GRADER's model has none either).
+    smoothly to ``[LOG_STD_MIN, LOG_STD_MAX]``. After
+    :meth:`~torchrl_grader.modules.NodeWorldModelBase.set_normalization` (the recipe calls it before
+    every fit on layouts with continuous nodes, ``model.normalize``) the inputs are standardised and
+    ``delta`` is predicted in units of the buffer's ``std(next - current)``, as PETS normalises.
 
     All members run as one batched computation: the weights of layer ``l`` are one
     ``[E, in, out]`` tensor and the layer is one ``baddbmm``.
@@ -128,7 +130,7 @@ class EnsembleWorldModel(NodeWorldModelBase):
         """Every member's prediction parameters, ``[E, *B, M, O]``."""
         batch_shape = observation.shape[:-1]
         obs = observation.reshape(-1, observation.shape[-1])
-        x = torch.cat([obs, action.reshape(-1, action.shape[-1]).to(obs.dtype)], -1)
+        x = torch.cat(self.normalize_inputs(obs, action.reshape(-1, action.shape[-1]).to(obs.dtype)), -1)
         w, b = self.weights, self.biases
         h = nn.functional.silu(torch.matmul(x, w[0]) + b[0])  # [E, B, H]: x broadcast to every member
         for layer in range(1, len(w) - 1):
@@ -136,7 +138,9 @@ class EnsembleWorldModel(NodeWorldModelBase):
         out = torch.baddbmm(b[-1], h, w[-1]).view(self.ensemble_size, obs.shape[0], *self._logit.shape)
         if self._has_cont:
             resid = torch.cat([obs, obs.new_zeros(obs.shape[0], 1)], -1).index_select(1, self._resid_col)
-            out = torch.where(self._log_std, soft_bound_log_std(out), out + resid.view_as(out[0]))
+            # out_scale / out_shift: 1 / 0 until set_normalization, then the buffer's change statistics
+            out = torch.where(self._log_std, soft_bound_log_std(out + self.out_shift),
+                              torch.addcmul(resid.view_as(out[0]), out, self.out_scale))
         return out.view(self.ensemble_size, *batch_shape, *self._logit.shape)
 
     def forward_params(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:

@@ -153,7 +153,7 @@ class RGCNWorldModel(NodeWorldModelBase):
         """Prediction parameters ``[*B, M, O]``."""
         batch_shape = observation.shape[:-1]
         obs = observation.reshape(-1, observation.shape[-1])
-        x = torch.cat([obs, action.reshape(-1, action.shape[-1]).to(obs.dtype)], -1)
+        x = torch.cat(self.normalize_inputs(obs, action.reshape(-1, action.shape[-1]).to(obs.dtype)), -1)
         b, s, h, nr = x.shape[0], self._enc_assign.shape[1], self.hidden_size, len(RELATIONS)
         w_enc = (self._enc_assign[:, :, None] * self.enc_weight.index_select(0, self._enc_row)[:, None, :]).view(-1, s * h)
         bias = self.enc_bias.index_select(0, self._src_slot).view(s * h)
@@ -167,6 +167,9 @@ class RGCNWorldModel(NodeWorldModelBase):
         m = self.layout.num_state
         tgt = self._tgt_slot
         out = torch.baddbmm(self.dec_bias.index_select(0, tgt), feat[:m].view(m, b, h), self.dec_weight.index_select(0, tgt))
+        out = out.transpose(0, 1)  # [B, M, O]
+        # after set_normalization: residual means and scaled log-stds (identity before)
+        out = self.denormalize_params(out, obs)
         if self._log_std is not None:
-            out = torch.where(self._log_std[:, None, :], soft_bound_log_std(out), out)
-        return out.transpose(0, 1).reshape(*batch_shape, m, self.out_width)
+            out = torch.where(self._log_std, soft_bound_log_std(out), out)
+        return out.reshape(*batch_shape, m, self.out_width)

@@ -123,8 +123,12 @@ class ICILWorldModel(NodeWorldModelBase):
 
     def forward_params(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         batch_shape = observation.shape[:-1]
-        z = torch.cat([self.phi(observation), action.to(observation.dtype)], -1)
-        return self.dynamics(z).reshape(*batch_shape, self.layout.num_state, self.out_width)
+        raw = observation.reshape(-1, observation.shape[-1])
+        obs, act = self.normalize_inputs(raw, action.reshape(-1, action.shape[-1]).to(raw.dtype))
+        z = torch.cat([self.phi(obs), act], -1)
+        out = self.dynamics(z).view(raw.shape[0], self.layout.num_state, self.out_width)
+        out = self.denormalize_params(out, raw)  # identity before set_normalization
+        return out.reshape(*batch_shape, self.layout.num_state, self.out_width)
 
     def noise_features(self, observation: torch.Tensor, env_index: torch.Tensor) -> torch.Tensor:
         """``psi_e(s)`` ``[B, H]`` of flat observations ``[B, D_s]`` from environments ``[B]``."""
@@ -155,6 +159,9 @@ class ICILWorldModel(NodeWorldModelBase):
         if bool((env < 0).any()) or bool((env >= self.num_envs).any()):
             raise ValueError(f"{self.env_index_key!r} must be in [0, {self.num_envs}), got values "
                              f"{sorted(set(env.tolist()))}.")
+        # the networks read standardised continuous dims after set_normalization (as forward_params),
+        # and the reconstruction is of those values
+        obs, _ = self.normalize_inputs(obs)
         phi = self.phi(obs)
         psi = self.noise_features(obs, env)
         recon = self.decoder(torch.cat([phi, psi], -1)).view(-1, self.layout.num_state, self.out_width)

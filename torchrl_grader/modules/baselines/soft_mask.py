@@ -215,7 +215,8 @@ class SoftMaskWorldModel(_SoftMaskBase):
 
     def forward_params(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         batch_shape = observation.shape[:-1]
-        x = torch.cat([observation, action.to(observation.dtype)], -1).reshape(-1, self._d_in)
+        raw = observation.reshape(-1, observation.shape[-1])
+        x = torch.cat(self.normalize_inputs(raw, action.reshape(-1, action.shape[-1]).to(raw.dtype)), -1)
         slot = self.adjacency.slot
         mask = self.edge_probabilities().T[:, self._src_of_dim]  # [M, D]
         # Unit-norm weights per (slot, source block, hidden unit): a block's input scale is its mask
@@ -228,7 +229,8 @@ class SoftMaskWorldModel(_SoftMaskBase):
         hid = torch.tanh(torch.matmul(x, w1) + self.b1[slot])  # [M, B, H]
         hid = torch.relu(torch.baddbmm(self.b2[slot], hid, self.w2[slot]))
         out = torch.baddbmm(self.b3[slot], hid, self.w3[slot])  # [M, B, O]
-        return out.transpose(0, 1).reshape(*batch_shape, self.layout.num_state, self.out_width)
+        out = self.denormalize_params(out.transpose(0, 1), raw)  # identity before set_normalization
+        return out.reshape(*batch_shape, self.layout.num_state, self.out_width)
 
     def param_groups(self, lr: float) -> list[dict]:
         """The network's weights with ``weight_decay``, the edge logits without it."""
@@ -355,7 +357,8 @@ class ScoreWorldModel(_SoftMaskBase):
     def forward_params(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         batch_shape = observation.shape[:-1]
         m, h = self.layout.num_state, self.hidden_size
-        x = torch.cat([observation, action.to(observation.dtype)], -1).reshape(-1, self._src_of_dim.shape[0])
+        raw = observation.reshape(-1, observation.shape[-1])
+        x = torch.cat(self.normalize_inputs(raw, action.reshape(-1, action.shape[-1]).to(raw.dtype)), -1)
         b, s = x.shape[0], self._canon.shape[0]
         # Block-diagonal encoder: [D, S * H], one matmul embeds every source.
         enc = x.new_zeros(x.shape[1], s, h)
@@ -377,7 +380,8 @@ class ScoreWorldModel(_SoftMaskBase):
             r, z = torch.sigmoid(i_r + h_r), torch.sigmoid(i_z + h_z)
             hcur = torch.lerp(torch.tanh(i_n + r * h_n), hcur, z)
         out = torch.baddbmm(self.dec_bias[slot], hcur, self.dec_weight[slot])  # [M, B, O]
-        return out.transpose(0, 1).reshape(*batch_shape, m, self.out_width)
+        out = self.denormalize_params(out.transpose(0, 1), raw)  # identity before set_normalization
+        return out.reshape(*batch_shape, m, self.out_width)
 
 
 def _uniform(shape, fan_in: int) -> torch.Tensor:
