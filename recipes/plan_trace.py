@@ -12,7 +12,8 @@ with the same ``--seed``), prints
 * ``p_goal``: the model's one-step probability, on the real transition just taken, that every goal
   node takes its desired value (product over goal nodes);
 * for each node of ``--nodes``: its real value before and after the step and the model's one-step
-  prediction (first dimension of a continuous node; the class of a categorical one).
+  prediction (every dimension of a continuous node, e.g. ``x, y`` of a position; the class of a
+  categorical one).
 
 This is how the Crash failure of the event-replay model was found (README, "Crash"): in failed
 episodes ``p_goal`` rose to 0.5-0.66 while the pedestrian was still 8-10 m ahead of a braking car.
@@ -33,7 +34,8 @@ from retest import load_run  # noqa: E402
 
 def trace(run_dir, episodes: int, *, nodes=(), seed: int | None = None) -> list[dict]:
     """One dict per episode: ``success``, ``steps`` and per step ``plan``, ``p_goal`` and, per node
-    of ``nodes``, ``(before, after, predicted)``."""
+    of ``nodes``, ``(before, after, predicted)``: class indices of a categorical node, lists of every
+    dimension of a continuous one."""
     cfg, env, model, model_env, planner, layout, seed = load_run(run_dir, seed=seed)
     names = layout.state_names
     unknown = [n for n in nodes if n not in names]
@@ -68,12 +70,18 @@ def trace(run_dir, episodes: int, *, nodes=(), seed: int | None = None) -> list[
                 row = {"plan": plans[t] if t < len(plans) else None, "p_goal": float(p_goal[t])}
                 for name in nodes:
                     s, nd = slices[name], layout.state[names.index(name)]
-                    value = (lambda x: int(x[s].argmax())) if nd.is_categorical else (lambda x: float(x[s][0]))
+                    value = ((lambda x: int(x[s].argmax())) if nd.is_categorical
+                             else (lambda x: [round(float(v), 4) for v in x[s]]))
                     row[name] = (value(obs[t]), value(nxt[t]), value(pred[t]))
                 steps.append(row)
             out.append({"success": bool(traj["next", "terminated"].any()), "steps": steps})
     env.close()
     return out
+
+
+def _fmt(value) -> str:
+    """A categorical class as it is, a continuous node's dimensions as ``a,b`` (2 decimals)."""
+    return str(value) if isinstance(value, int) else ",".join(f"{v:.2f}" for v in value)
 
 
 def main():
@@ -89,7 +97,8 @@ def main():
         print(f"episode {i}: success {ep['success']}, {len(ep['steps'])} steps")
         for t, row in enumerate(ep["steps"]):
             plan = "  n/a" if row["plan"] is None else f"{row['plan']:6.2f}"
-            cols = "".join(f"  {k} {v[0]:.2f}->{v[1]:.2f} (pred {v[2]:.2f})" for k, v in row.items() if isinstance(v, tuple))
+            cols = "".join(f"  {k} {_fmt(v[0])}->{_fmt(v[1])} (pred {_fmt(v[2])})"
+                           for k, v in row.items() if isinstance(v, tuple))
             print(f"  t{t:3d} plan {plan}  p_goal {row['p_goal']:.3f}{cols}")
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(episodes, indent=1))

@@ -243,3 +243,6 @@ def test_tiny_recipe_runs_on_crash(tmp_path, method):
     assert on_disk["method"] == method and on_disk["env"] == "Crash-C" and on_disk["env_steps"] == 60
     assert OmegaConf.create(on_disk["config"]).model.hidden_size == 8
     assert math.isfinite(summary["success_rate"])
+    # the recipe normalized the baseline's continuous nodes from the buffer (model.normalize)
+    state = torch.load(tmp_path / "model.pt", weights_only=True)["world_model"]
+    assert bool(state["normalized"]) and not torch.equal(state["in_scale_obs"], torch.ones_like(state["in_scale_obs"]))

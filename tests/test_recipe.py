@@ -169,6 +169,12 @@ def test_tiny_run_on_crash_discovers_a_mixed_graph(tmp_path):
     true = json.loads((tmp_path / "true_graph.json").read_text())
     assert graph != true and 0 < summary["shd"]  # estimated from 60 transitions, not copied
     assert summary["recall"] > 0
+    # recipes/plan_trace.py on a continuous node: every dimension (x, y of a position) per step
+    episodes = _load("plan_trace").trace(tmp_path, 1, nodes=["ego_pos", "crash0"])
+    for row in episodes[0]["steps"]:
+        before, after, predicted = row["ego_pos"]
+        assert len(before) == len(after) == len(predicted) == 2 and after[0] > before[0]  # the ego drives on
+        assert all(isinstance(v, int) for v in row["crash0"])
 
 
 def test_event_replay_adds_the_goal_events_to_the_fitting_batches_and_retest(tmp_path):
