@@ -14,6 +14,7 @@ so one planning call of the paper's 1000 x 20 takes a few seconds:
 
     python benchmarks/crash_planning_ceiling.py --setting I --episodes 20
     python benchmarks/crash_planning_ceiling.py --setting I --scene open --episodes 10
+    python benchmarks/crash_planning_ceiling.py --setting I --ped-steering 20 --episodes 10
     python benchmarks/crash_planning_ceiling.py --setting C --candidates 200 --horizon 10 --episodes 50
 """
 from __future__ import annotations
@@ -60,12 +61,15 @@ def main():
     p.add_argument("--horizon", type=int, default=20)
     p.add_argument("--candidates", type=int, default=1000)
     p.add_argument("--gamma", type=float, default=0.99)
+    p.add_argument("--ped-steering", type=float, default=60.0, help="the env's ped_steering (degrees)")
     p.add_argument("--seed", type=int, default=0, help="planner seed; episode k resets with seed 10000 + k")
     args = p.parse_args()
-    env = grader_envs.CrashEnv(setting=args.setting, split=args.split, scene=args.scene)
-    sim = grader_envs.CrashEnv(setting=args.setting, split=args.split, scene=args.scene)  # the planner's model
+    kw = dict(setting=args.setting, split=args.split, scene=args.scene, ped_steering=args.ped_steering)
+    env = grader_envs.CrashEnv(**kw)
+    sim = grader_envs.CrashEnv(**kw)  # the planner's model
     print(f"exact-model random shooting ({args.candidates} x {args.horizon}, gamma {args.gamma}) on Crash-"
-          f"{args.setting} {args.split}, scene {args.scene}, {args.episodes} episodes", flush=True)
+          f"{args.setting} {args.split}, scene {args.scene}, ped_steering {args.ped_steering:g}, "
+          f"{args.episodes} episodes", flush=True)
     rng = np.random.default_rng(args.seed)
     wins, seen, t0 = 0, 0, time.perf_counter()
     for ep in range(args.episodes):

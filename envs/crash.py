@@ -21,10 +21,22 @@ Scene (metres; x along the road, y across it, the ego drives towards +x)
       the sidewalk (``-4 < y < 8``), no more than 1 m behind the ego's rear and less than 15 m ahead of its
       centre (along the ego's heading), and in the ego's line of sight: the segment from the ego's
       centre to the pedestrian's centre does not cross Car 1's rectangle.
-    * **Pedestrians**: 0.6 m x 0.6 m highway-env vehicles, at most 3 m/s, steering up to 60 deg,
+    * **Pedestrians**: 0.6 m x 0.6 m highway-env vehicles, at most 3 m/s, steering up to ``ped_steering`` (60 deg),
       accelerating up to 3 m/s^2; they start standing ``d`` metres ahead of the ego (where, see
       *start scene*). They cannot cross the median (``y >= -1.7``) or leave the sidewalk
       (``y <= 10.5``).
+
+      *Pedestrian steering* (``ped_steering``, degrees, default 60): the front-wheel angle of the
+      bicycle model that a steering command of +-1 sets. On a 0.6 m body the heading turns at
+      ``v sin(beta) / 0.3`` rad/s with ``beta = atan(tan(steer) / 2)``: up to about 190 deg/s at
+      1.5 m/s with 60 deg, 50 deg/s with 20. Uniform random actions therefore spin a 60-deg
+      pedestrian on the spot and rarely carry it the 5 m from the kerb into the ego's path; with
+      20 deg they walk further. Measured over 1000 test episodes of uniform random actions
+      (parked scene; settings I / S-train / C-train / C-test): 1.3 / 2.0 / 2.2 / 1.4 % crashes with
+      60 deg, 4.6 / 4.9 / 4.1 / 2.6 % with 30, 7.3 / 5.9 / 4.5 / 2.9 % with 20, 7.2 / 6.9 / 5.0 /
+      4.2 % with 15; with Car 1 moved out of the scene 0 of 1000 at every limit (a hit still needs
+      its cover); the scripted expert (200 I test episodes, its timing tuned at 60 deg) 99.5 % at
+      60, 96 % at 30, 95 % at 20. The dynamics' graph is the same at every limit.
     * **Car 1**: at most 12 m/s, up to 4 m/s^2 and 30 deg of steering; it stays within its lane
       (``2.2 <= y <= 6``: it never touches the ego's lane), so its only effect on the ego is
       blocking the ego's view.
@@ -251,6 +263,11 @@ class CrashEnv(gym.Env):
         render_mode (str, optional): ``"rgb_array"`` (highway-env's renderer, offscreen; needs no
             display).
         scene (str): start scene, ``"parked"`` (default) or ``"open"`` (see the module docstring).
+        ped_steering (float): the pedestrians' steering limit in degrees, ``0 < ped_steering < 90``
+            (the bicycle model's front-wheel angle that an action of +-1 commands). Default 60. On a
+            0.6 m body a large limit makes uniform random actions spin the pedestrian: it turns up
+            to about 190 deg/s at 1.5 m/s with 60, 50 deg/s with 20 (see the module docstring,
+            *Pedestrian steering*). The graph does not depend on it.
 
     Examples:
         >>> import gymnasium as gym
@@ -267,7 +284,8 @@ class CrashEnv(gym.Env):
     render_size = (600, 160)
 
     def __init__(self, setting: str = "I", split: str = "train", max_steps: int = 30,
-                 end_on_success: bool | None = None, render_mode: str | None = None, scene: str = "parked"):
+                 end_on_success: bool | None = None, render_mode: str | None = None, scene: str = "parked",
+                 ped_steering: float = 60.0):
         if setting not in SETTINGS:
             raise ValueError(f"Unknown setting {setting!r} for Crash; expected one of {SETTINGS}.")
         if scene not in SCENES:
@@ -276,6 +294,9 @@ class CrashEnv(gym.Env):
             raise ValueError(f"Unknown split {split!r}; expected one of {SPLITS}.")
         if not isinstance(max_steps, (int, np.integer)) or isinstance(max_steps, bool) or max_steps < 1:
             raise ValueError(f"max_steps must be an int >= 1, got {max_steps!r}.")
+        if isinstance(ped_steering, bool) or not isinstance(ped_steering, (int, float, np.integer, np.floating)) \
+                or not 0.0 < float(ped_steering) < 90.0:
+            raise ValueError(f"ped_steering must be a number of degrees in (0, 90), got {ped_steering!r}.")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"Unknown render_mode {render_mode!r}; expected one of {self.metadata['render_modes']}.")
         self.setting, self.split, self.max_steps = setting, split, int(max_steps)
@@ -295,6 +316,9 @@ class CrashEnv(gym.Env):
         self.road = _road()
         self.ego = _Ego(self.road, [0.0, 0.0])
         self.peds = [_Pedestrian(self.road, [0.0, 0.0]), _Pedestrian(self.road, [0.0, 0.0])]
+        self.ped_steering = float(ped_steering)
+        for ped in self.peds:
+            ped.STEER = float(np.deg2rad(self.ped_steering))
         self.cars = [_NearCar(self.road, [0.0, 4.0]), _FarCar(self.road, [0.0, -6.0]), _FarCar(self.road, [0.0, -10.0])]
         self.road.vehicles = [self.ego, *self.peds, *self.cars]
         self._objects = [self.ego, *self.peds, *self.cars]

@@ -1,6 +1,7 @@
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 from gymnasium.utils.env_checker import check_env
 from scipy.stats import ks_2samp
 from torchrl.envs import GymEnv
@@ -244,6 +245,55 @@ def test_random_actions_crash_rarely_and_only_in_the_parked_scene():
     assert 1 <= wins["parked"] <= 15 and wins["open"] <= 1, wins
 
 
+def _random_hits(env, episodes, rng, car1_away=False):
+    hits = 0
+    for ep in range(episodes):
+        env.reset(seed=ep)
+        if car1_away:  # nothing can hide the pedestrian
+            env.cars[0].position = np.array([-60.0, 4.0])
+        for _ in range(env.max_steps):
+            a = rng.uniform(-1, 1, 8)
+            if car1_away:
+                a[2:4] = (-1.0, 0.0)
+            _, _, term, trunc, _ = env.step(a)
+            if term or trunc:
+                break
+        hits += int(term)
+    return hits
+
+
+def test_pedestrian_steering_limit():
+    """``ped_steering`` (degrees) scales the pedestrians' steering command only: a full left
+    command turns them less at 20 than at 60 deg, uniform random actions then crash more often
+    (measured over 1000 test episodes: 7.3 % at 20 vs 1.3 % at 60), a hit still needs Car 1's
+    cover (0 of 1000 at either limit with Car 1 out of the scene), and the graph is unchanged."""
+    turns = {}
+    for deg in (60, 20):
+        env = CrashEnv(setting="I", split="test", ped_steering=deg)
+        env.reset(seed=0)
+        env.peds[0].speed = 1.5
+        h0 = env.peds[0].heading
+        env.step(np.array([0, 1, 0, 0, 0, 0, 0, 0], dtype=np.float64))
+        turns[deg] = env.peds[0].heading - h0
+    assert 0 < turns[20] < 0.5 * turns[60], turns
+    hits = {deg: _random_hits(CrashEnv(setting="I", split="test", ped_steering=deg), 300,
+                              np.random.default_rng(0)) for deg in (60, 20)}
+    assert hits[20] >= 10 and hits[20] > 2 * hits[60], hits
+    assert _random_hits(CrashEnv(setting="I", split="test", ped_steering=20), 300,
+                        np.random.default_rng(1), car1_away=True) == 0
+    env = CrashEnv(ped_steering=20)
+    assert torch.equal(env.derive_true_graph().adjacency, env.true_graph.adjacency)
+
+
+def test_exploration_script_rates():
+    """``benchmarks/crash_exploration.py``: the scripted expert still solves the scene with the
+    pedestrians' 20-deg steering (95 % of 200 measured), and without Car 1 nothing crashes."""
+    from crash_exploration import success_rate
+    env = CrashEnv(setting="I", split="test", ped_steering=20)
+    assert success_rate(env, 20, "expert") >= 0.8
+    assert success_rate(env, 100, "random_no_car1", seed=3) == 0.0
+
+
 def test_exact_model_random_shooting_finishes_the_experts_crash():
     """``benchmarks/crash_planning_ceiling.py``'s planner, handed over 10 steps before the scripted
     expert's crash, creates the crash itself (8 of 8 episodes were measured at 200 x 10)."""
@@ -299,6 +349,9 @@ def test_training_episodes_go_on_after_success_and_reward_once():
     ({"max_steps": 2.5}, "max_steps must be an int >= 1"),
     ({"render_mode": "human"}, "Unknown render_mode"),
     ({"scene": "street"}, "Unknown scene 'street' for Crash"),
+    ({"ped_steering": 0}, "ped_steering must be a number of degrees in"),
+    ({"ped_steering": 90}, "ped_steering must be a number of degrees in"),
+    ({"ped_steering": "20"}, "ped_steering must be a number of degrees in"),
 ])
 def test_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):

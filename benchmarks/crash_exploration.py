@@ -1,0 +1,78 @@
+"""How often a policy that knows nothing reaches Crash's goal: the exploration side of the task.
+
+Before its world model has seen a crash, GRADER's planner ties every candidate (no predicted hit, a
+flat imagined reward) and acts uniformly at random, as its epsilon-greedy share does anyway, so the
+first crashes in the replay buffer come from random actions. This script prints, per pedestrian
+steering limit (``CrashEnv(ped_steering=...)``) and setting, the share of episodes that uniform
+random actions in ``[-1, 1]^8`` end in the goal; the same with Car 1 moved out of the scene (0
+when every crash needs Car 1's cover, the causal story of the task); and the scripted
+``expert_action()``'s success (the scene stays solvable). Episode ``k`` resets with seed ``k``.
+
+    python benchmarks/crash_exploration.py
+    python benchmarks/crash_exploration.py --steering 60 30 20 15 --episodes 1000
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from grader_envs.crash import SCENES, CrashEnv
+
+CASES = (("I", "test"), ("S", "train"), ("C", "train"), ("C", "test"))
+
+
+def success_rate(env: CrashEnv, episodes: int, policy: str, seed: int = 0) -> float:
+    """Share of ``episodes`` reaching the goal under ``policy``: ``"random"``, ``"random_no_car1"``
+    (Car 1 parked 60 m behind the ego and braking) or ``"expert"``."""
+    rng = np.random.default_rng(seed)
+    wins = 0
+    for ep in range(episodes):
+        env.reset(seed=ep)
+        if policy == "random_no_car1":
+            env.cars[0].position = np.array([-60.0, 4.0])
+        success = False
+        for _ in range(env.max_steps):
+            if policy == "expert":
+                a = env.expert_action()
+            else:
+                a = rng.uniform(-1.0, 1.0, 8)
+                if policy == "random_no_car1":
+                    a[2:4] = (-1.0, 0.0)
+            _, _, term, trunc, info = env.step(a)
+            success = info["is_success"]
+            if term or trunc:
+                break
+        wins += int(success)
+    return wins / episodes
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--steering", type=float, nargs="+", default=[60.0, 20.0], help="ped_steering values (deg)")
+    p.add_argument("--episodes", type=int, default=1000, help="random-action episodes per case")
+    p.add_argument("--expert-episodes", type=int, default=200)
+    p.add_argument("--scene", default="parked", choices=list(SCENES))
+    args = p.parse_args()
+    if args.episodes < 1 or args.expert_episodes < 0:
+        p.error("--episodes must be >= 1 and --expert-episodes >= 0")
+    print(f"Crash, scene {args.scene}: share of episodes reaching the goal "
+          f"({args.episodes} random-action episodes per case, {args.expert_episodes} expert episodes)", flush=True)
+    head = "  ".join(f"random {s}-{sp}" for s, sp in CASES)
+    print(f"{'ped_steering':>12s}  {head}  random I-test no Car 1  expert I-test")
+    for deg in args.steering:
+        t0 = time.perf_counter()
+        row = [success_rate(CrashEnv(setting=s, split=sp, scene=args.scene, ped_steering=deg), args.episodes, "random")
+               for s, sp in CASES]
+        row.append(success_rate(CrashEnv(setting="I", split="test", scene=args.scene, ped_steering=deg),
+                                args.episodes, "random_no_car1"))
+        expert = (success_rate(CrashEnv(setting="I", split="test", scene=args.scene, ped_steering=deg),
+                               args.expert_episodes, "expert") if args.expert_episodes else float("nan"))
+        cells = "  ".join(f"{v:>{len(f'random {s}-{sp}')}.3f}" for v, (s, sp) in zip(row, CASES))
+        print(f"{deg:>12g}  {cells}  {row[-1]:>22.3f}  {expert:>13.3f}   ({time.perf_counter() - t0:.0f} s)",
+              flush=True)
+
+
+if __name__ == "__main__":
+    main()
