@@ -4,7 +4,10 @@ For each data set ``benchmarks/discovery_continuous.crash_transitions(n, seed=s)
 Crash preset's discovery (``conditioning="all"``, ``refine=True``) with no rare-event rule, with
 ``rare_events="keep"`` (every varying source) and with ``rare_events="test"`` (the small
 conditioning sets), and prints ``crash0``'s non-self true parents found, the non-parents kept and the
-graph's SHD (README, "Discovery", "Rare events with continuous nodes").
+graph's SHD (README, "Discovery", "Rare events with continuous nodes"). The rule ``perm`` is
+``rare_events="test"`` with ``rare_test="permutation"`` (the energy-distance permutation test of
+the rare target's sources), ``either`` the same with ``rare_test="either"`` (a source passes
+either test).
 
     python benchmarks/crash_rare_events.py --seeds 0 1 2 3
 
@@ -35,7 +38,7 @@ import torch
 from discovery_continuous import crash_transitions
 from torchrl_grader.discovery import discover
 
-RULES = ("none", "keep", "test")
+RULES = ("none", "keep", "test", "perm", "either")
 
 
 def rule_kwargs(rule: str, min_informative: int, slack: float) -> dict:
@@ -43,7 +46,10 @@ def rule_kwargs(rule: str, min_informative: int, slack: float) -> dict:
         return {}
     if rule == "keep":
         return {"min_informative": min_informative, "rare_events": "keep"}
-    return {"min_informative": min_informative, "rare_events": "test", "rare_slack": slack}
+    kwargs = {"min_informative": min_informative, "rare_events": "test", "rare_slack": slack}
+    if rule in ("perm", "either"):
+        kwargs["rare_test"] = "permutation" if rule == "perm" else "either"
+    return kwargs
 
 
 def subsample(data, hits: torch.Tensor, k: int, rows: int | None, generator: torch.Generator):
@@ -87,13 +93,13 @@ def main():
                 data = subsample(full, is_hit, k, args.rows, torch.Generator().manual_seed(seed))
                 print(f" {k} hits kept, {data.shape[0]} rows", flush=True)
             for rule in args.rules:
-                for slack in (args.slack if rule == "test" else [0.0]):
+                for slack in (args.slack if rule in ("test", "perm", "either") else [0.0]):
                     start = time.perf_counter()
                     graph = discover(data, layout, conditioning="all", refine=True,
                                      **rule_kwargs(rule, args.min_informative, slack))
                     seconds = time.perf_counter() - start
                     found = set(graph.parents(args.target)) - {args.target}
-                    tag = f"{rule} slack {slack:g}" if rule == "test" else rule
+                    tag = f"{rule} slack {slack:g}" if rule in ("test", "perm", "either") else rule
                     print(f"  {tag:14s} parents {len(found & parents)} / {len(parents)}, non-parents "
                           f"{sorted(found - parents)}, SHD {graph.metrics(true)['shd']}, {seconds:.1f} s", flush=True)
 

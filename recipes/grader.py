@@ -365,6 +365,7 @@ def train(cfg: DictConfig) -> dict:
                                    refine=cfg.discovery.get("refine", False),
                                    rare_events=cfg.discovery.get("rare_events", None),
                                    rare_slack=float(cfg.discovery.get("rare_slack", 0.0)),
+                                   rare_test=cfg.discovery.get("rare_test", "regression"),
                                    min_effect=float(cfg.discovery.get("min_effect", 0.0))))
             log.info("offline graph from %d random transitions: %d edges", data.numel(), graph.num_edges)
         history, env_steps, resumed_wall = run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
@@ -502,6 +503,7 @@ def run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
             rare_events=cfg.discovery.get("rare_events", None),
             rare_pool=cfg.discovery.get("rare_pool", "window"),
             rare_slack=float(cfg.discovery.get("rare_slack", 0.0)),
+            rare_test=cfg.discovery.get("rare_test", "regression"),
             min_effect=float(cfg.discovery.get("min_effect", 0.0)),
         )
         discovery.register(trainer)

@@ -563,3 +563,96 @@ def test_min_effect_removes_misfit_edges_on_crash_data():
     mb, ms = base.metrics(true), strict.metrics(true)
     assert ms["shd"] + 3 <= mb["shd"] and ms["precision"] >= mb["precision"] + 0.05
     assert set(strict.parents("crash0")) == set(base.parents("crash0"))  # rare-event columns untouched
+
+
+def test_energy_permutation_test_is_calibrated_stratified_and_finds_a_cause_from_few_events():
+    from torchrl_grader.discovery import energy_pvalues
+
+    g = torch.Generator().manual_seed(0)
+    # Calibration: 3 events placed at random among 400 rows, a 2-d source; P(p <= alpha) <= alpha
+    # (measured at this seed: 4.2 % at 0.05, 0.8 % at 0.01 over 500 repetitions).
+    reps, at5, at1 = 500, 0, 0
+    for r in range(reps):
+        x = torch.randn(400, 2, generator=g)
+        ev = torch.zeros(400, dtype=torch.bool)
+        ev[torch.randperm(400, generator=g)[:3]] = True
+        p = float(energy_pvalues([x], ev, permutations=199, generator=r)[0])
+        at5 += p <= 0.05
+        at1 += p <= 0.01
+    assert 0.02 * reps <= at5 <= 0.08 * reps and at1 <= 0.025 * reps
+    # Power where the regression test has none: 5 hits among 1000 rows, caused by a large x; the
+    # regression test's p-value cannot go below attainable_pvalue(5) = 0.057.
+    found, false_z = 0, 0
+    for r in range(50):
+        layout, data = _rare_pool_data(1000, 5, shift=0.0, seed=r)
+        x, z = data["observation"][:, :1], data["observation"][:, 1:2]
+        ev = data["next", "observation"][:, 3] > 0.5
+        p = energy_pvalues([x, z], ev, generator=r)
+        found += int(p[0] < 0.01)
+        false_z += int(p[1] < 0.01)
+    assert found >= 45 and false_z <= 3  # measured: 50 / 50 and 0 / 50
+    # Strata: a source that differs between strata (the target's current value) but not between
+    # events and non-events within one is no evidence; pooled, it would look like one.
+    s = torch.randn(2000, 1, generator=g)
+    strata = (torch.arange(2000) < 1000).long()
+    s = s + 6.0 * strata[:, None]
+    ev = torch.zeros(2000, dtype=torch.bool)
+    ev[torch.randperm(1000, generator=g)[:20]] = True  # all in stratum 1 (rows 0-999)
+    assert float(energy_pvalues([s], ev, strata)[0]) > 0.05
+    assert float(energy_pvalues([s], ev)[0]) < 0.01
+    # no informative stratum: every p-value is 1; a constant source: 1
+    assert energy_pvalues([s], torch.zeros(2000, dtype=torch.bool)).tolist() == [1.0]
+    assert energy_pvalues([torch.zeros(2000, 2)], ev).tolist() == [1.0]
+    for bad in (0, True, 1.5):
+        with pytest.raises(ValueError, match="permutations"):
+            energy_pvalues([s], ev, permutations=bad)
+    with pytest.raises(ValueError, match="bool"):
+        energy_pvalues([s], ev.long())
+    with pytest.raises(ValueError, match="source 0"):
+        energy_pvalues([s[:10]], ev)
+    with pytest.raises(ValueError, match="strata"):
+        energy_pvalues([s], ev, strata.float())
+
+
+def test_rare_test_permutation_finds_the_cause_of_a_target_with_few_events():
+    from torchrl_grader.discovery import rare_event_pvalues
+
+    layout, data = _rare_pool_data(1000, 5, shift=0.0, seed=0)
+    assert discover(data, layout, min_informative=100).parents("hit") == []  # regression: p >= 0.057
+    perm = discover(data, layout, min_informative=100, rare_test="permutation")
+    assert perm.parents("hit") == ["x"]
+    p = rare_event_pvalues(data, layout, 100, test="permutation")
+    reg = rare_event_pvalues(data, layout, 100)
+    assert torch.equal(p[2, 2], reg[2, 2])  # the target's own row keeps the regression test
+    assert float(p[0, 2]) == 1 / 1000 and float(reg[0, 2]) > 0.05
+    # the rows of the other (continuous) targets are untested, as with the regression test
+    assert torch.isnan(p[:, :2]).all()
+    with pytest.raises(ValueError, match="rare_test"):
+        discover(data, layout, min_informative=100, rare_test="exact")
+    with pytest.raises(ValueError, match="rare_test"):
+        discover(data, layout, min_informative=100, rare_events="keep", rare_test="permutation")
+    with pytest.raises(ValueError, match="rare_permutations"):
+        discover(data, layout, min_informative=100, rare_test="permutation", rare_permutations=0)
+    with pytest.raises(ValueError, match="test"):
+        rare_event_pvalues(data, layout, 100, test="exact")
+    # "either": the union of the two rules, each at its own level (the regression test's with the slack)
+    for seed in range(4):
+        layout, few = _rare_pool_data(1000, 2, shift=0.0, seed=seed)
+        union = set()
+        for rare_test in ("regression", "permutation"):
+            union |= set(discover(few, layout, min_informative=100, rare_test=rare_test, rare_slack=2.0).parents("hit"))
+        assert set(discover(few, layout, min_informative=100, rare_test="either", rare_slack=2.0).parents("hit")) == union
+    # the hook passes it on
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+    from torchrl_grader import CausalDiscoveryHook, CausalGraph
+
+    rb = ReplayBuffer(storage=LazyTensorStorage(2000))
+    rb.extend(data)
+    for rare_test, expected in (("regression", []), ("permutation", ["x"])):
+        graph = CausalGraph.full(layout)
+        CausalDiscoveryHook(rb, graph, window=1000, min_informative=100, rare_test=rare_test).run_discovery()
+        assert graph.parents("hit") == expected
+    with pytest.raises(ValueError, match="rare_test"):
+        CausalDiscoveryHook(rb, graph, rare_test="exact")
+    with pytest.raises(ValueError, match="rare_test"):
+        CausalDiscoveryHook(rb, graph, rare_test="permutation", rare_events="keep")

@@ -148,6 +148,8 @@ def test_conditioning_and_refine_defaults_and_the_crash_preset():
     # the collision node: tested with the small sets on the whole buffer's hits (README, "Rare events")
     assert crash.min_informative == 100 and crash.rare_events == "test" and crash.rare_pool == "buffer"
     assert config([]).discovery.rare_events is None and config([]).discovery.rare_pool == "window"
+    assert config([]).discovery.rare_test == "regression" and crash.rare_test == "regression"
+    assert config(["+experiment=crash", "discovery.rare_test=permutation"]).discovery.rare_test == "permutation"
     preset = config(["+experiment=crash"])
     assert preset.model.event_replay == 16 and preset.planner.reward == "expected_dense"
     # the paper's 10 epochs per episode, uncapped (ceil(10 * 10000 / 256) = 391 steps at a full buffer)

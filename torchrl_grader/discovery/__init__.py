@@ -9,16 +9,18 @@ from tensordict import TensorDictBase
 from ..graph import CausalGraph, Node, NodeLayout
 from .independence import (STATISTICS, TESTS, categorical_pvalues, informative_counts, interaction_parents,
                            screen_state_parents)
+from .permutation import energy_pvalues
 from .regression import CONDITIONING, conditioning_sets, regression_pvalues
 
 __all__ = ["discover", "independence_pvalues", "categorical_pvalues", "regression_pvalues", "conditioning_sets",
            "TESTS", "STATISTICS", "CATEGORICAL_PAIRS", "DEFAULT_TEST", "CONDITIONING", "interaction_parents",
            "screen_state_parents", "informative_counts", "refine_edges", "REFINE_Z_FEATURES", "rare_event_edges",
-           "rare_event_pvalues", "RARE_EVENTS", "attainable_pvalue"]
+           "rare_event_pvalues", "RARE_EVENTS", "RARE_TESTS", "attainable_pvalue", "energy_pvalues"]
 
 
 CATEGORICAL_PAIRS = ("chi2", "regression")
 RARE_EVENTS = ("test", "keep")
+RARE_TESTS = ("regression", "permutation", "either")
 
 # Default test: chosen by SHD measured in benchmarks/discovery_accuracy.py (see README, "Discovery"):
 # the conditional test recovers parent->child edges that only show through a co-parent's
@@ -189,6 +191,8 @@ def discover(
     rare_events: str | None = None,
     rare_data: TensorDictBase | None = None,
     rare_slack: float = 0.0,
+    rare_test: str = "regression",
+    rare_permutations: int = 999,
     min_effect: float = 0.0,
 ) -> CausalGraph:
     """Estimates the transition causal graph from a batch of transitions.
@@ -295,6 +299,20 @@ def discover(
             their hits kept, true parents (of 20) / non-parents kept at slack 2: 10 / 11, 14 / 11,
             15 / 1, 11 / 0, 15 / 0; without slack 0 / 0 up to 5 hits (README, "Rare events with
             continuous nodes").
+        rare_test (str): with ``rare_events="test"``, the test of a rare target's sources:
+            ``"regression"`` (default; the regression test given the target's current value and the
+            actions) or ``"permutation"`` (an energy-distance two-sample test of the sources' values
+            at the events against the other rows, event labels permuted within the target's current
+            value; :func:`~torchrl_grader.discovery.permutation.energy_pvalues`). The permutation
+            test has no floor but ``1 / (1 + rare_permutations)`` on its p-value, so it can find a
+            source from a handful of events, but it does not condition on the actions (the
+            target's own row keeps the regression test). With it, ``rare_slack`` scales that floor
+            (``max(eta, rare_slack / (1 + rare_permutations))``: ``eta`` at the defaults).
+            ``"either"``: a source passes if either test passes at its level (the regression
+            test's with ``rare_slack``): the slack's guesses while there are one or two events, the
+            permutation test's power from a few more. See :func:`rare_event_pvalues` and README,
+            "Rare events with continuous nodes".
+        rare_permutations (int): label permutations of ``rare_test="permutation"`` (default 999).
 
         min_effect (float): with the regression test (pairs that involve a continuous node), an
             edge must also have an *effect size* of at least ``min_effect``: the estimated share of
@@ -350,6 +368,12 @@ def discover(
         raise ValueError(f"rare_slack must be a number >= 0, got {rare_slack!r}.")
     if rare_slack and rare_events != "test":
         raise ValueError("rare_slack is used only with rare_events='test'.")
+    if rare_test not in RARE_TESTS:
+        raise ValueError(f"Unknown rare_test {rare_test!r}; expected one of {RARE_TESTS}.")
+    if rare_test != "regression" and rare_events != "test":
+        raise ValueError("rare_test is used only with rare_events='test'.")
+    if isinstance(rare_permutations, bool) or not isinstance(rare_permutations, int) or rare_permutations < 1:
+        raise ValueError(f"rare_permutations must be an int >= 1, got {rare_permutations!r}.")
     if refine and layout.all_categorical and categorical_pairs == "chi2":
         raise ValueError("refine needs the regression test: an all-categorical layout uses the chi-square "
                          "test unless categorical_pairs='regression' (screening is its order-1 step).")
@@ -378,14 +402,22 @@ def discover(
         if rare_events == "keep":
             keep = keep | rare_event_edges(data, layout, min_informative)
         else:
-            rare_p, events = rare_event_pvalues(data, layout, min_informative, rare_data=rare_data,
-                                                num_features=num_features, ridge=ridge, bandwidth=bandwidth,
-                                                generator=generator, return_events=True)
-            rare_cols = torch.isfinite(rare_p).all(0)
-            # With few events the test cannot reach eta (attainable_pvalue); rare_slack > 0 keeps
-            # the sources whose p-value is within that factor of the attainable one instead.
-            level = torch.clamp(rare_slack * attainable_pvalue(events), min=float(eta))
-            keep[:, rare_cols] = rare_p[:, rare_cols] < level[rare_cols]
+            rare_keep = None
+            for one in (("regression", "permutation") if rare_test == "either" else (rare_test,)):
+                rare_p, events = rare_event_pvalues(data, layout, min_informative, rare_data=rare_data,
+                                                    num_features=num_features, ridge=ridge, bandwidth=bandwidth,
+                                                    generator=generator, return_events=True, test=one,
+                                                    permutations=rare_permutations)
+                rare_cols = torch.isfinite(rare_p).all(0)
+                # With few events the regression test cannot reach eta (attainable_pvalue); rare_slack > 0
+                # keeps the sources whose p-value is within that factor of the attainable one instead.
+                # The permutation test's floor is 1 / (1 + permutations) at any number of events.
+                floor = (attainable_pvalue(events) if one == "regression"
+                         else torch.full(events.shape, 1.0 / (1 + rare_permutations), dtype=torch.float64))
+                level = torch.clamp(rare_slack * floor, min=float(eta))
+                passed = rare_p < level
+                rare_keep = passed if rare_keep is None else rare_keep | passed
+            keep[:, rare_cols] = rare_keep[:, rare_cols]
     elif screening or min_informative or interactions:
         if not layout.all_categorical or test != "conditional":
             raise ValueError("screening, min_informative and interactions need an all-categorical layout and "
@@ -461,6 +493,15 @@ def _flat(data: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tenso
                  for k in ("observation", "action", ("next", "observation")))
 
 
+def _blocks(flat: torch.Tensor, nodes) -> list[torch.Tensor]:
+    """The column block of every node of ``nodes`` in the flat rows ``flat``."""
+    out, start = [], 0
+    for nd in nodes:
+        out.append(flat[:, start:start + nd.size])
+        start += nd.size
+    return out
+
+
 def _event_rows(obs: torch.Tensor, nxt: torch.Tensor, start: int, k: int, modal: torch.Tensor) -> torch.Tensor:
     """Rows whose categorical block ``[start, start + k)`` moves to another value than ``modal[current]``."""
     cur = obs[:, start:start + k].argmax(-1)
@@ -478,6 +519,8 @@ def rare_event_pvalues(
     bandwidth: float | None = None,
     generator: torch.Generator | int | None = None,
     return_events: bool = False,
+    test: str = "regression",
+    permutations: int = 999,
 ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """p-values ``[M + N, M]`` of the rare categorical targets' columns (``discover(rare_events="test")``).
 
@@ -493,6 +536,15 @@ def rare_event_pvalues(
     given those values is unchanged), so the test stays valid on the sample and gains power with
     every event. Columns of the other targets are NaN. With ``return_events``, also the events
     counted per target (``[M]``, int64; 0 for continuous targets).
+
+    ``test="permutation"``: every source but the target itself is tested instead by the
+    energy-distance permutation test of :func:`~torchrl_grader.discovery.permutation.energy_pvalues`
+    on the same rows: the source's values on the event rows against the other rows, labels
+    permuted ``permutations`` times within the target's current value. It conditions on the
+    target's current value only (not on the actions) and its p-value has no floor but
+    ``1 / (1 + permutations)``, where the regression test's is about ``Phi(-sqrt(k / 2))`` at ``k``
+    events (:func:`attainable_pvalue`). The target's own row keeps the regression test (given the
+    actions): within a stratum of its current value it is constant.
 
     Examples:
         >>> import torch
@@ -511,6 +563,8 @@ def rare_event_pvalues(
         >>> (p[:, 2] < 0.01).tolist()  # x, z, hit, a -> hit
         [True, False, False, False]
     """
+    if test not in ("regression", "permutation"):
+        raise ValueError(f"Unknown test {test!r}; expected 'regression' or 'permutation'.")
     obs, act, nxt = _flat(data)
     m, na = layout.num_state, layout.num_action
     pvalues = torch.full((m + na, m), float("nan"), dtype=torch.float64)
@@ -551,9 +605,21 @@ def rare_event_pvalues(
         if 0 < events < min_events:
             mask = torch.zeros(m + na, m, dtype=torch.bool)
             mask[:, j] = True
+            if test == "permutation":
+                mask[:, j] = False
+                mask[j, j] = True
             col = regression_pvalues(*rows, layout, test="conditional", mask=mask, num_features=num_features,
                                      ridge=ridge, bandwidth=bandwidth, generator=generator, conditioning="target")
             pvalues[:, j] = col[:, j]
+            if test == "permutation":
+                r_obs, r_act, r_nxt = rows
+                cur = r_obs[:, start:start + k].argmax(-1)
+                is_event = _event_rows(r_obs, r_nxt, start, k, modal)
+                blocks = _blocks(r_obs, layout.state) + _blocks(r_act, layout.action)
+                others = [i for i in range(m + na) if i != j]
+                perm_p = energy_pvalues([blocks[i] for i in others], is_event, cur, permutations=permutations,
+                                        generator=generator)
+                pvalues[others, j] = perm_p
         counted[j] = events
         start += nd.size
     return (pvalues, counted) if return_events else pvalues

@@ -8,7 +8,7 @@ import torch
 from tensordict import NestedKey, TensorDictBase
 from torchrl.trainers import TrainerHookBase
 
-from ..discovery import DEFAULT_TEST, discover
+from ..discovery import DEFAULT_TEST, RARE_TESTS, discover
 from ..graph import CausalGraph
 
 __all__ = ["CausalDiscoveryHook", "RARE_POOLS"]
@@ -65,6 +65,10 @@ class CausalDiscoveryHook(TrainerHookBase):
             window of 2000 holds only the last ~67 Crash episodes' hits).
         rare_slack (float): ``discover``'s level for rare targets with too few events to reach
             ``eta`` (a multiple of the attainable p-value). Default 0 (off).
+        rare_test (str): ``discover``'s test of a rare target's sources: ``"regression"``
+            (default), ``"permutation"`` (energy-distance permutation test, no p-value floor
+            at few events; :func:`~torchrl_grader.discovery.permutation.energy_pvalues`) or
+            ``"either"`` (a source passes either).
         min_effect (float): ``discover``'s smallest effect size of a regression-tested edge (the
             share of the target's variance the source explains beyond the conditioning set).
             Default 0 (off).
@@ -109,6 +113,7 @@ class CausalDiscoveryHook(TrainerHookBase):
         rare_events: str | None = None,
         rare_pool: str = "window",
         rare_slack: float = 0.0,
+        rare_test: str = "regression",
         min_effect: float = 0.0,
     ):
         if every_episodes < 1:
@@ -121,11 +126,17 @@ class CausalDiscoveryHook(TrainerHookBase):
             raise ValueError(f"Unknown rare_pool {rare_pool!r}; expected one of {RARE_POOLS}.")
         if rare_pool == "buffer" and (graph.layout.all_categorical or rare_events == "keep"):
             raise ValueError("rare_pool='buffer' needs rare_events='test' (the default), on a layout with continuous nodes.")
+        if rare_test not in RARE_TESTS:
+            raise ValueError(f"Unknown rare_test {rare_test!r}; expected one of {RARE_TESTS}.")
+        if rare_test != "regression" and (graph.layout.all_categorical or rare_events == "keep"):
+            raise ValueError(f"rare_test={rare_test!r} needs rare_events='test' (the default), on a layout with "
+                             "continuous nodes.")
         self.replay_buffer = replay_buffer
         self.graph = graph
         self.rare_events = rare_events
         self.rare_pool = rare_pool
         self.rare_slack = rare_slack
+        self.rare_test = rare_test
         self.min_effect = min_effect
         self.every_episodes = every_episodes
         self.window = window
@@ -171,7 +182,7 @@ class CausalDiscoveryHook(TrainerHookBase):
                             conditioning=self.conditioning, interactions=self.interactions, refine=self.refine,
                             rare_events=self.rare_events,
                             rare_data=self.older() if self.rare_pool == "buffer" else None,
-                            rare_slack=self.rare_slack, min_effect=self.min_effect)
+                            rare_slack=self.rare_slack, rare_test=self.rare_test, min_effect=self.min_effect)
         self.graph.update_(estimate)
         self.num_discoveries += 1
         metrics: dict[str, float] = {"graph_edges": float(self.graph.num_edges), "discovery_samples": float(data.numel())}

@@ -11,5 +11,6 @@ refine: false         # re-test kept edges given the target's other kept parents
 rare_events: null     # rare categorical targets under min_informative: test (default with continuous nodes) | keep
 rare_pool: window     # window | buffer: a rare target's events among the buffer's older transitions join its test
 rare_slack: 0.0       # with rare_events=test: level max(eta, slack * attainable p-value) for rare targets with few events
+rare_test: regression # with rare_events=test: regression | permutation (energy-distance permutation test of a rare target's sources) | either
 min_effect: 0.0       # regression-tested edges also need this effect size (share of the target's variance; README, Discovery)
 offline_episodes: 100 # random-policy episodes for graph_mode=offline
