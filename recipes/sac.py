@@ -21,7 +21,8 @@ Loop (one TorchRL ``Trainer`` iteration per collected batch of ``env.max_steps``
 episode, as ``recipes/grader.py``): collect with the stochastic actor (uniform actions for the
 first ``collector.init_random_frames`` frames), add to the replay buffer, take
 ``sac.update_iterations`` gradient steps per collected frame, each followed by a soft update of the
-target critics; every ``eval.every_episodes`` episodes, test the greedy actor on the test split;
+target critics; every ``eval.every_episodes`` episodes, test the actor on the test split (its mean
+or mode; ``eval.exploration=random``: its samples);
 stop after ``train_episodes`` finished episodes. The run folder holds ``summary.json``,
 ``curves.csv`` / ``curves.png``, the CSV logs and the W&B (offline) files.
 """
@@ -40,6 +41,7 @@ from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import Bounded, LazyTensorStorage, MultiOneHot, OneHot, TensorDictReplayBuffer
 from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import ExplorationType
 from torchrl.modules import MLP, OneHotCategorical, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import DiscreteSACLoss, LossModule, SACLoss, SoftUpdate
 from torchrl.trainers import ReplayBufferTrainer, Trainer
@@ -70,6 +72,18 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError(f"sac.tau must lie in (0, 1], got {cfg.sac.tau!r}.")
     if cfg.device != "cpu" and not torch.cuda.is_available() and not str(cfg.device).startswith("cpu"):
         raise ValueError(f"device={cfg.device!r} was asked for, but torch sees no CUDA device.")
+    eval_exploration(cfg)
+
+
+EVAL_EXPLORATION = {"deterministic": ExplorationType.DETERMINISTIC, "random": ExplorationType.RANDOM}
+
+
+def eval_exploration(cfg: DictConfig) -> ExplorationType:
+    """The actor's exploration type in the tests, from ``eval.exploration``."""
+    name = cfg.eval.get("exploration", "deterministic")
+    if name not in EVAL_EXPLORATION:
+        raise ValueError(f"eval.exploration must be one of {sorted(EVAL_EXPLORATION)}, got {name!r}.")
+    return EVAL_EXPLORATION[name]
 
 
 def make_sac_env(cfg: DictConfig, split: str, seed: int):
@@ -152,8 +166,9 @@ def train(cfg: DictConfig) -> dict:
     target_update = SoftUpdate(loss_module, tau=cfg.sac.tau)
     trainer.register_op("post_optim", target_update.step)
 
+    exploration = eval_exploration(cfg)
     evaluation = EvaluationHook(test_env, actor, every_episodes=cfg.eval.every_episodes,
-                                num_episodes=cfg.eval.episodes, max_steps=max_steps)
+                                num_episodes=cfg.eval.episodes, max_steps=max_steps, exploration_type=exploration)
     evaluation.register(trainer)
 
     rb_hook.register(trainer)  # the replay buffer is part of the trainer's (checkpointed) state
@@ -162,7 +177,8 @@ def train(cfg: DictConfig) -> dict:
 
     log.info("final test: %d episodes on the test split", cfg.eval.final_episodes)
     final = evaluate_success(test_env, actor, cfg.eval.final_episodes, max_steps=max_steps,
-                             progress=_progress_printer(cfg.eval.final_episodes, cfg.progress_bar))
+                             progress=_progress_printer(cfg.eval.final_episodes, cfg.progress_bar),
+                             exploration_type=exploration)
     summary = write_outputs(cfg, run_dir, final, None, None, None, evaluation.history, evaluation.env_steps,
                             time.perf_counter() - t_start)
     finish_run(cfg, run_dir, logger, summary, evaluation.env_steps, [train_env, test_env])

@@ -7,6 +7,7 @@ import sys
 
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.data import Bounded, MultiOneHot, OneHot
 from torchrl.envs import GymEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
@@ -102,6 +103,7 @@ def test_per_env_paper_hyper_parameters_are_selected_by_env_name():
 @pytest.mark.parametrize("method, override, match", [
     ("sac", "sac.tau=0", "sac.tau must be > 0"),
     ("sac", "train_episodes=0", "train_episodes must be >= 1"),
+    ("sac", "eval.exploration=mean", "eval.exploration must be one of"),
     ("icin", "graph_mode=full", "graph_mode must be 'true'"),
     ("icin", "dagger.beta_decay=1.5", "dagger.beta_decay must lie in"),
 ])
@@ -258,3 +260,30 @@ def test_sac_with_the_papers_fixed_alpha_avoids_the_goal(tmp_path):
     recipes/config/sac.yaml); measured 0.00 test success on the same task."""
     summary = load_recipe("sac").train(config("sac", [*SMALL_CHEMISTRY, "train_episodes=150", f"run_dir={tmp_path}"]))
     assert summary["success_rate"] <= 0.3
+
+
+def test_evaluation_runs_the_policy_under_the_exploration_type_asked_for():
+    from torchrl.envs.utils import ExplorationType, exploration_type
+    from torchrl_grader.trainers import EvaluationHook
+
+    env, _ = chemistry_env("test", seed=3)
+    seen = []
+
+    def act(td):
+        seen.append(exploration_type())
+        return td.set("action", env.action_spec.rand())
+
+    evaluate_success(env, act, 2, max_steps=3)
+    assert set(seen) == {ExplorationType.DETERMINISTIC}
+    seen.clear()
+    evaluate_success(env, act, 2, max_steps=3, exploration_type=ExplorationType.RANDOM)
+    assert set(seen) == {ExplorationType.RANDOM}
+    seen.clear()
+    hook = EvaluationHook(env, act, every_episodes=1, num_episodes=1, max_steps=3,
+                          exploration_type=ExplorationType.RANDOM)
+    hook(TensorDict({("next", "done"): torch.ones(1, 1, dtype=torch.bool)}, [1]))
+    assert seen and set(seen) == {ExplorationType.RANDOM}
+    with pytest.raises(TypeError, match="ExplorationType"):
+        evaluate_success(env, act, 1, max_steps=3, exploration_type="random")
+    with pytest.raises(TypeError, match="ExplorationType"):
+        EvaluationHook(env, act, every_episodes=1, num_episodes=1, max_steps=3, exploration_type="random")

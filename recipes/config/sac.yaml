@@ -43,6 +43,7 @@ eval:
   every_episodes: 20        # periodic test on the test split (learning curve)
   episodes: 20              # test episodes per periodic test
   final_episodes: 200       # test episodes of the final success rate
+  exploration: deterministic  # deterministic: the actor's mean (TanhNormal) or mode | random: its samples
 progress_bar: true
 checkpoint:                 # as recipes/grader.py: resume a killed run with resume=true
   every_batches: 10

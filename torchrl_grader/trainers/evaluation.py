@@ -24,11 +24,15 @@ def evaluate_success(
     max_steps: int,
     success_key: NestedKey = ("next", "terminated"),
     progress: Callable[[int, float], None] | None = None,
+    exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
 ) -> dict[str, float]:
-    """Runs ``num_episodes`` episodes (deterministic exploration) and returns the success rate.
+    """Runs ``num_episodes`` episodes and returns the success rate.
 
     An episode succeeds when ``success_key`` is set at any of its steps (for the goal envs of this
-    project, ``terminated`` means the goal was reached).
+    project, ``terminated`` means the goal was reached). The policy runs under
+    ``exploration_type`` (default ``DETERMINISTIC``: a stochastic actor's mode or mean, a planner
+    without its epsilon-greedy exploration); ``ExplorationType.RANDOM`` samples a stochastic
+    actor's actions.
 
     Returns:
         ``{"success_rate", "success_sem", "episode_length"}``: mean success, its standard error
@@ -36,8 +40,10 @@ def evaluate_success(
     """
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}.")
+    if not isinstance(exploration_type, ExplorationType):
+        raise TypeError(f"exploration_type must be a torchrl ExplorationType, got {exploration_type!r}.")
     successes, lengths = [], []
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
+    with set_exploration_type(exploration_type):
         for i in range(num_episodes):
             traj = env.rollout(max_steps, policy, break_when_any_done=True)
             successes.append(float(traj.get(success_key).any()))
@@ -65,6 +71,7 @@ class EvaluationHook(TrainerHookBase):
         max_steps (int): episode length limit.
         done_key (NestedKey): key counting finished training episodes in collected batches.
         extra (callable, optional): returns extra scalars to record with each point (e.g. SHD).
+        exploration_type (ExplorationType): as in :func:`evaluate_success` (default ``DETERMINISTIC``).
 
     Examples:
         >>> import torch
@@ -82,13 +89,17 @@ class EvaluationHook(TrainerHookBase):
     """
 
     def __init__(self, env: EnvBase, policy, *, every_episodes: int, num_episodes: int, max_steps: int,
-                 done_key: NestedKey = ("next", "done"), extra: Callable[[], dict] | None = None):
+                 done_key: NestedKey = ("next", "done"), extra: Callable[[], dict] | None = None,
+                 exploration_type: ExplorationType = ExplorationType.DETERMINISTIC):
         if every_episodes < 1:
             raise ValueError(f"every_episodes must be >= 1, got {every_episodes}.")
         self.env, self.policy = env, policy
         self.every_episodes, self.num_episodes, self.max_steps = every_episodes, num_episodes, max_steps
         self.done_key = done_key
         self.extra = extra
+        if not isinstance(exploration_type, ExplorationType):
+            raise TypeError(f"exploration_type must be a torchrl ExplorationType, got {exploration_type!r}.")
+        self.exploration_type = exploration_type
         self.episodes = 0
         self.env_steps = 0
         self.history: list[dict[str, float]] = []
@@ -99,7 +110,8 @@ class EvaluationHook(TrainerHookBase):
         self.env_steps += batch.numel()
         if self.episodes // self.every_episodes == before:
             return None
-        res = evaluate_success(self.env, self.policy, self.num_episodes, max_steps=self.max_steps)
+        res = evaluate_success(self.env, self.policy, self.num_episodes, max_steps=self.max_steps,
+                               exploration_type=self.exploration_type)
         point = {"episode": float(self.episodes), "env_steps": float(self.env_steps), "test_success": res["success_rate"]}
         if self.extra is not None:
             point.update(self.extra())
