@@ -152,6 +152,12 @@ def test_conditioning_and_refine_defaults_and_the_crash_preset():
     assert config(["+experiment=crash", "discovery.rare_test=permutation"]).discovery.rare_test == "permutation"
     preset = config(["+experiment=crash"])
     assert preset.model.event_replay == 16 and preset.planner.reward == "expected_dense"
+    # the recipes' pedestrians steer up to 20 deg (the env class keeps highway-env's 60; README, "Crash")
+    env = _load("grader").make_env(preset, "train", None, 0)
+    assert preset.env.ped_steering == 20 and env._env.unwrapped.ped_steering == 20.0
+    assert config(["env=crash"]).env.ped_steering == 20
+    assert _load("grader").make_env(config(["+experiment=crash", "env.ped_steering=60"]), "train", None, 0) \
+        ._env.unwrapped.ped_steering == 60.0
     # the paper's 10 epochs per episode, uncapped (ceil(10 * 10000 / 256) = 391 steps at a full buffer)
     assert preset.model.max_optim_steps >= math.ceil(preset.model.epochs * preset.model.buffer_size / preset.model.batch_size)
     assert config([]).model.max_optim_steps == 64
