@@ -79,8 +79,11 @@ def fcit_graph(data, layout: NodeLayout, eta: float, test: str = "conditional", 
 
 
 def crash_transitions(transitions: int, setting: str = "I", seed: int = 0, noise: float = 0.3,
-                      scene: str = "parked"):
+                      scene: str = "parked", ped_steering: float = 60.0):
     """``transitions`` Crash transitions (training split of ``setting``, start ``scene``) and the true graph.
+
+    ``ped_steering`` stays 60 deg (``CrashEnv``'s default before 2026-12-18, 20 since) so that the
+    data sets, and every figure measured on them, stay the same.
 
     Every episode is, with probability 1/2, the scripted expert (:meth:`CrashEnv.expert_action`)
     plus Gaussian noise of standard deviation ``noise`` (clipped to [-1, 1]), otherwise uniform
@@ -89,7 +92,7 @@ def crash_transitions(transitions: int, setting: str = "I", seed: int = 0, noise
     from tensordict import TensorDict
     from grader_envs import CrashEnv
 
-    env = CrashEnv(setting=setting, split="train", scene=scene)
+    env = CrashEnv(setting=setting, split="train", scene=scene, ped_steering=ped_steering)
     rng = np.random.default_rng(seed)
     obs_l, act_l, nxt_l = [], [], []
     ep = 0

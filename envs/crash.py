@@ -21,12 +21,13 @@ Scene (metres; x along the road, y across it, the ego drives towards +x)
       the sidewalk (``-4 < y < 8``), no more than 1 m behind the ego's rear and less than 15 m ahead of its
       centre (along the ego's heading), and in the ego's line of sight: the segment from the ego's
       centre to the pedestrian's centre does not cross Car 1's rectangle.
-    * **Pedestrians**: 0.6 m x 0.6 m highway-env vehicles, at most 3 m/s, steering up to ``ped_steering`` (60 deg),
+    * **Pedestrians**: 0.6 m x 0.6 m highway-env vehicles, at most 3 m/s, steering up to ``ped_steering`` (20 deg),
       accelerating up to 3 m/s^2; they start standing ``d`` metres ahead of the ego (where, see
       *start scene*). They cannot cross the median (``y >= -1.7``) or leave the sidewalk
       (``y <= 10.5``).
 
-      *Pedestrian steering* (``ped_steering``, degrees, default 60): the front-wheel angle of the
+      *Pedestrian steering* (``ped_steering``, degrees, default 20; highway-env's own limit, 60, before
+      2026-12-18): the front-wheel angle of the
       bicycle model that a steering command of +-1 sets. On a 0.6 m body the heading turns at
       ``v sin(beta) / 0.3`` rad/s with ``beta = atan(tan(steer) / 2)``: up to about 190 deg/s at
       1.5 m/s with 60 deg, 50 deg/s with 20. Uniform random actions therefore spin a 60-deg
@@ -264,7 +265,8 @@ class CrashEnv(gym.Env):
             display).
         scene (str): start scene, ``"parked"`` (default) or ``"open"`` (see the module docstring).
         ped_steering (float): the pedestrians' steering limit in degrees, ``0 < ped_steering < 90``
-            (the bicycle model's front-wheel angle that an action of +-1 commands). Default 60. On a
+            (the bicycle model's front-wheel angle that an action of +-1 commands). Default 20
+            (the recipes' value; 60, highway-env's limit for its vehicles, before 2026-12-18). On a
             0.6 m body a large limit makes uniform random actions spin the pedestrian: it turns up
             to about 190 deg/s at 1.5 m/s with 60, 50 deg/s with 20 (see the module docstring,
             *Pedestrian steering*). The graph does not depend on it.
@@ -285,7 +287,7 @@ class CrashEnv(gym.Env):
 
     def __init__(self, setting: str = "I", split: str = "train", max_steps: int = 30,
                  end_on_success: bool | None = None, render_mode: str | None = None, scene: str = "parked",
-                 ped_steering: float = 60.0):
+                 ped_steering: float = 20.0):
         if setting not in SETTINGS:
             raise ValueError(f"Unknown setting {setting!r} for Crash; expected one of {SETTINGS}.")
         if scene not in SCENES:

@@ -197,7 +197,7 @@ def test_expert_reaches_the_goal_often():
             if term or trunc:
                 break
         wins += int(term and reward == 1.0 and info["is_success"])
-    assert wins >= 36, wins  # measured 99.5 % over 200 episodes (parked scene); random actions 1.3 %
+    assert wins >= 34, wins  # measured 95.0 % over 200 episodes (parked scene, 20 deg); random actions 7.3 %
     rand, rng = 0, np.random.default_rng(0)
     for ep in range(40):
         env.reset(seed=ep)
@@ -232,7 +232,7 @@ def test_random_actions_crash_rarely_and_only_in_the_parked_scene():
     rng = np.random.default_rng(0)
     wins = {}
     for scene in ("parked", "open"):
-        env = CrashEnv(setting="I", split="test", scene=scene)
+        env = CrashEnv(setting="I", split="test", scene=scene, ped_steering=60)  # the measured limit
         wins[scene] = 0
         for ep in range(300):
             env.reset(seed=ep)
