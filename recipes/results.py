@@ -516,10 +516,16 @@ def main(argv=None):
             failures = run_all(jobs, out, overrides, args.workers)
         print(f"{len(jobs)} runs ({failures} failed) in {(time.time() - t0) / 60:.1f} min with {args.workers} workers "
               f"({args.backend})", file=sys.stderr)
-    protocol = (f"Preset `{args.preset}`: methods {methods}, tasks {tasks}, seeds {seeds}, overrides {overrides or 'none'} "
-                f"(each recipe's defaults otherwise); success = share of the final test episodes on the test split that "
-                f"reach the goal; std = population std over seeds; `[n]` = finished seeds. Produced by "
-                f"`python recipes/results.py --preset {args.preset}`.")
+    common = ("success = share of the final test episodes on the test split that reach the goal; std = population "
+              "std over seeds; `[n]` = finished seeds.")
+    if args.table_only:
+        # The runs may come from another command (or another preset): do not claim a protocol.
+        protocol = (f"Re-read from the finished runs in `{out}` (`--table-only`): methods {methods}, tasks {tasks}, "
+                    f"seeds {seeds}; each run's protocol is its own `config.yaml`. {common}")
+    else:
+        protocol = (f"Preset `{args.preset}`: methods {methods}, tasks {tasks}, seeds {seeds}, overrides "
+                    f"{overrides or 'none'} (each recipe's defaults otherwise); {common} Produced by "
+                    f"`python recipes/results.py --preset {args.preset}`.")
     print(write_results(out, results, methods, tasks, protocol))
     return 1 if failures else 0
 

@@ -72,6 +72,19 @@ def test_main_table_beside_paper_and_flags_lost_cells(tmp_path):
     assert "Stack-I,grader,2,92.00,2.00,95.6,5.4,-3.60,3.00,1.0" in rows
 
 
+def test_table_only_does_not_claim_the_presets_protocol(tmp_path):
+    """Re-read runs may come from any command: the header names the run folders, not a preset."""
+    runner = load_runner()
+    out, results = tmp_path / "runs", tmp_path / "tables"
+    fake_run(out, "Crash-I", "random", 0, 0.05)
+    assert runner.main(["--table-only", "--methods", "random", "--tasks", "Crash-I", "--seeds", "0",
+                        "--out", str(out), "--results", str(results)]) == 0
+    md = (results / "main.md").read_text()
+    assert "`--table-only`" in md and "its own `config.yaml`" in md
+    assert "Preset `small`" not in md and "train_episodes=100" not in md
+    assert "| Random policy | 5.0 ± 0.0 [1] |" in md
+
+
 def test_bad_selection_is_rejected():
     runner = load_runner()
     with pytest.raises(SystemExit):
