@@ -236,6 +236,12 @@ def _segment_hits_rectangle(p0, p1, obj: Vehicle) -> bool:
     return True
 
 
+def _clip(x: float, lo: float, hi: float) -> float:
+    """``np.clip`` for one Python float, without numpy's dispatch (about 20x faster per call; the
+    intervention derivation of the true graph makes ~500,000 such calls)."""
+    return min(max(float(x), lo), hi)
+
+
 def _wrap(angle: float) -> float:
     return float((angle + np.pi) % (2 * np.pi) - np.pi)
 
@@ -395,8 +401,8 @@ class CrashEnv(gym.Env):
 
     def _simulate(self, action: np.ndarray) -> None:
         ego = self.ego
-        accel = -EGO_BRAKE if self._ego_sees_a_pedestrian() else float(
-            np.clip(1.5 * (EGO_TARGET_SPEED - ego.speed), -EGO_BRAKE, EGO_ACCEL_MAX))
+        accel = -EGO_BRAKE if self._ego_sees_a_pedestrian() else _clip(
+            1.5 * (EGO_TARGET_SPEED - ego.speed), -EGO_BRAKE, EGO_ACCEL_MAX)
         commands = [(ego, accel, 0.0)]
         for k, ped in enumerate(self.peds):
             if self._present(k):
@@ -406,12 +412,12 @@ class CrashEnv(gym.Env):
         ego_speed = ego.speed
         for obj, a, steer in commands:
             # keep the speed inside [MIN_SPEED, MAX_SPEED] exactly (highway-env only damps it)
-            a = float(np.clip(a, (obj.MIN_SPEED - obj.speed) / DT, (obj.MAX_SPEED - obj.speed) / DT))
-            obj.act({"acceleration": a, "steering": float(np.clip(steer, -obj.STEER, obj.STEER))})
+            a = _clip(a, (obj.MIN_SPEED - obj.speed) / DT, (obj.MAX_SPEED - obj.speed) / DT)
+            obj.act({"acceleration": a, "steering": _clip(steer, -obj.STEER, obj.STEER)})
             obj.step(DT)
-            obj.speed = float(np.clip(obj.speed, obj.MIN_SPEED, obj.MAX_SPEED))
+            obj.speed = _clip(obj.speed, obj.MIN_SPEED, obj.MAX_SPEED)
             obj.heading = _wrap(obj.heading - obj.HEADING_CENTRE) + obj.HEADING_CENTRE
-            obj.position[1] = np.clip(obj.position[1], *obj.Y_RANGE)
+            obj.position[1] = _clip(obj.position[1], *obj.Y_RANGE)
         for k, ped in enumerate(self.peds):
             if self.crash[k] != NOT_HIT or ego_speed < HIT_MIN_SPEED:
                 continue
