@@ -121,7 +121,7 @@ def test_ray_backend_runs_a_two_trial_sweep_on_a_local_ray_instance(tmp_path):
 
 
 SMOKE = ["train_episodes=3", "eval.every_episodes=3", "eval.episodes=1", "eval.final_episodes=2",
-         "planner.num_candidates=8", "planner.horizon=2", "planner.beam_width=4", "discovery.every_episodes=2",
+         "planner.num_candidates=8", "planner.horizon=2", "planner.beam_width=4", "model.hidden_size=16", "discovery.every_episodes=2",
          "discovery.offline_episodes=8", "discovery.min_samples=5", "model.max_optim_steps=2",
          "collector.init_random_frames=5", "logger.wandb=false", "sac.update_iterations=1", "sac.batch_size=16",
          "icin.max_optim_steps=2", "dagger.iteration_episodes=1"]
