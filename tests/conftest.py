@@ -22,3 +22,14 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 def _seed():
     torch.manual_seed(0)
 
+
+
+# The two files whose tests run whole recipes in subprocesses take about half of the default
+# suite's time between them; collected first, each goes to its own xdist worker at the start
+# (``--dist loadfile`` hands out files in collection order) instead of trailing at the end.
+_LONG_FILES = ("test_results_runner.py", "test_checkpoint.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(_LONG_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
