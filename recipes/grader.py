@@ -151,6 +151,9 @@ def validate(cfg: DictConfig) -> None:
         cfg.graph_mode = "true"
     if cfg.graph_mode not in GRAPH_MODES:
         raise ValueError(f"graph_mode={cfg.graph_mode!r} is not one of {GRAPH_MODES}.")
+    if "discovery" in cfg and cfg.discovery.get("oracle_columns", None) and cfg.graph_mode != "discovered":
+        raise ValueError(f"discovery.oracle_columns={list(cfg.discovery.oracle_columns)} patches discovered graphs; "
+                         f"it needs graph_mode=discovered, got {cfg.graph_mode!r}.")
     if cfg.model.kind not in MODEL_KINDS:
         raise ValueError(f"model.kind={cfg.model.kind!r} is not one of {MODEL_KINDS}.")
     if cfg.planner.kind not in PLANNERS:
@@ -505,6 +508,7 @@ def run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
             rare_slack=float(cfg.discovery.get("rare_slack", 0.0)),
             rare_test=cfg.discovery.get("rare_test", "regression"),
             min_effect=float(cfg.discovery.get("min_effect", 0.0)),
+            oracle_columns=list(cfg.discovery.get("oracle_columns", None) or ()),
         )
         discovery.register(trainer)
 

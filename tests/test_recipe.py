@@ -100,6 +100,15 @@ def test_bad_config_values_fail_at_start(tmp_path, override, match):
         load_recipe().train(config([override, "logger.wandb=false", f"run_dir={tmp_path}"]))
 
 
+@pytest.mark.parametrize("overrides, match", [
+    (["graph_mode=full", "discovery.oracle_columns=[ego_vel]"], "needs graph_mode=discovered, got 'full'"),
+    (["discovery.oracle_columns=[ego_vel]"], r"oracle_columns \['ego_vel'\] are not state nodes"),
+])
+def test_oracle_columns_are_checked_at_start(tmp_path, overrides, match):
+    with pytest.raises(ValueError, match=match):
+        load_recipe().train(config([*overrides, "logger.wandb=false", f"run_dir={tmp_path}"]))
+
+
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error on a machine without CUDA")
 def test_cuda_device_without_cuda_fails_at_start(tmp_path):
     with pytest.raises(ValueError, match="device='cuda' was asked for"):

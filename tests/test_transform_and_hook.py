@@ -91,3 +91,34 @@ def test_hook_state_dict_round_trip():
     assert other_graph == graph and other.episodes == hook.episodes == 10 and other.num_discoveries == 1
     with pytest.raises(ValueError, match="eta must lie in"):
         CausalDiscoveryHook(rb, graph, eta=0)
+
+
+def test_hook_oracle_columns_replace_only_the_named_targets():
+    # x' = a (discoverable), y' independent of everything, but the "true" graph claims x -> y:
+    # with oracle_columns=["y"] the y column is the true one whatever the data say, x stays discovered.
+    layout = NodeLayout([Node("x", 2), Node("y", 2)], [Node("a", 2)])
+    true = CausalGraph.from_edges(layout, [("a", "x"), ("x", "y")])
+    g = torch.Generator().manual_seed(0)
+    n = 400
+    x, y, a, ny = (torch.randint(2, (n,), generator=g) for _ in range(4))
+    oh = lambda v: torch.nn.functional.one_hot(v, 2).float()
+    done = torch.zeros(n, 1, dtype=torch.bool)
+    done[9::10] = True
+    batch = TensorDict({"observation": torch.cat([oh(x), oh(y)], -1), "action": oh(a),
+                        ("next", "observation"): torch.cat([oh(a), oh(ny)], -1), ("next", "done"): done}, [n])
+    results = {}
+    for columns in ((), ("y",)):
+        graph = CausalGraph.full(layout)
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(n))
+        rb.extend(batch)
+        hook = CausalDiscoveryHook(rb, graph, every_episodes=40, true_graph=true, oracle_columns=columns)
+        hook(batch)
+        assert hook.num_discoveries == 1
+        results[columns] = sorted(graph.edges())
+    assert results[()] == [("a", "x")]
+    assert results[("y",)] == [("a", "x"), ("x", "y")]
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(n))
+    with pytest.raises(ValueError, match="needs true_graph"):
+        CausalDiscoveryHook(rb, CausalGraph.full(layout), oracle_columns=["y"])
+    with pytest.raises(ValueError, match="not state nodes"):
+        CausalDiscoveryHook(rb, CausalGraph.full(layout), true_graph=true, oracle_columns=["a"])

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import logging
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import torch
 from tensordict import NestedKey, TensorDictBase
@@ -72,6 +72,12 @@ class CausalDiscoveryHook(TrainerHookBase):
         min_effect (float): ``discover``'s smallest effect size of a regression-tested edge (the
             share of the target's variance the source explains beyond the conditioning set).
             Default 0 (off).
+        oracle_columns (sequence of str): an ablation, not a discovery rule: after every discovery
+            the parents of these state nodes are replaced by their parents in ``true_graph``
+            (required), the rest of the graph stays discovered. It tells which discovered parent
+            sets cost a learning run its success (``recipes/grader.py discovery.oracle_columns=[ego_vel]``).
+            Instances of a tied node type are replaced one by one: name every instance to keep
+            them tied. Default ``()``.
 
     Examples:
         >>> import torch
@@ -115,6 +121,7 @@ class CausalDiscoveryHook(TrainerHookBase):
         rare_slack: float = 0.0,
         rare_test: str = "regression",
         min_effect: float = 0.0,
+        oracle_columns: Sequence[str] = (),
     ):
         if every_episodes < 1:
             raise ValueError(f"every_episodes must be >= 1, got {every_episodes}.")
@@ -138,6 +145,16 @@ class CausalDiscoveryHook(TrainerHookBase):
         self.rare_slack = rare_slack
         self.rare_test = rare_test
         self.min_effect = min_effect
+        self.oracle_columns = tuple(oracle_columns)
+        if self.oracle_columns:
+            if true_graph is None:
+                raise ValueError("oracle_columns needs true_graph: the named targets' parents are read from it.")
+            if true_graph.layout != graph.layout:
+                raise ValueError("true_graph's layout differs from graph's.")
+            names = graph.layout.state_names
+            unknown = [n for n in self.oracle_columns if n not in names]
+            if unknown:
+                raise ValueError(f"oracle_columns {unknown} are not state nodes of the layout; expected some of {names}.")
         self.every_episodes = every_episodes
         self.window = window
         self.eta = eta
@@ -183,6 +200,12 @@ class CausalDiscoveryHook(TrainerHookBase):
                             rare_events=self.rare_events,
                             rare_data=self.older() if self.rare_pool == "buffer" else None,
                             rare_slack=self.rare_slack, rare_test=self.rare_test, min_effect=self.min_effect)
+        if self.oracle_columns:
+            adjacency = estimate.adjacency.clone()
+            for name in self.oracle_columns:
+                j = self.graph.layout.index(name)
+                adjacency[:, j] = self.true_graph.adjacency[:, j].to(adjacency.device)
+            estimate = adjacency
         self.graph.update_(estimate)
         self.num_discoveries += 1
         metrics: dict[str, float] = {"graph_edges": float(self.graph.num_edges), "discovery_samples": float(data.numel())}
