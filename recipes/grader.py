@@ -173,7 +173,7 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError(f"discovery.test={cfg.discovery.test!r} is not one of ('conditional', 'marginal').")
     if cfg.discovery.get("conditioning", "target") not in CONDITIONING:
         raise ValueError(f"discovery.conditioning={cfg.discovery.conditioning!r} is not one of {CONDITIONING}.")
-    for flag in ("screening", "interactions", "refine"):
+    for flag in ("screening", "interactions", "refine", "tied_sources"):
         if not isinstance(cfg.discovery.get(flag, False), bool):
             raise ValueError(f"discovery.{flag} must be true or false, got {cfg.discovery.get(flag)!r}.")
     if not 0.0 < cfg.discovery.eta < 1.0:
@@ -509,6 +509,7 @@ def run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
             rare_test=cfg.discovery.get("rare_test", "regression"),
             min_effect=float(cfg.discovery.get("min_effect", 0.0)),
             oracle_columns=list(cfg.discovery.get("oracle_columns", None) or ()),
+            tied_sources=cfg.discovery.get("tied_sources", False),
         )
         discovery.register(trainer)
 

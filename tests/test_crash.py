@@ -94,6 +94,16 @@ def test_car_headings_stay_continuous_around_their_driving_direction():
     assert jumps[[0, 3, 4, 5]].sum() == 0 and steps == 600
 
 
+def test_true_graph_is_a_fixed_point_of_tying():
+    # Instances of a tied type are exchangeable in the true dynamics: tying targets and the
+    # sources of untied targets (CausalGraph.tied(sources=True), discover(tied_sources=True))
+    # adds no edge to the true graph.
+    g = CrashEnv().true_graph
+    assert g.layout.tied
+    assert torch.equal(g.tied().adjacency, g.adjacency)
+    assert torch.equal(g.tied(sources=True).adjacency, g.adjacency)
+
+
 def test_true_graph_has_the_causal_story():
     g = CrashEnv().true_graph
     assert {"car1_pos", "ped0_pos", "ego_pos", "ego_vel"} <= _parents(g, "ego_vel")  # occlusion -> braking

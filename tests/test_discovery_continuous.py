@@ -656,3 +656,25 @@ def test_rare_test_permutation_finds_the_cause_of_a_target_with_few_events():
         CausalDiscoveryHook(rb, graph, rare_test="exact")
     with pytest.raises(ValueError, match="rare_test"):
         CausalDiscoveryHook(rb, graph, rare_test="permutation", rare_events="keep")
+
+
+def test_tied_sources_give_an_untied_target_every_instance_of_a_parent_type():
+    # x' = x - d0 (x brakes for the first instance); the second instance d1 is absent (zeros) in
+    # the data, as Crash-C's second pedestrian in training: the test cannot see d1 -> x, the tie can.
+    layout = NodeLayout([Node("x", 1, "continuous"), Node("d0", 1, "continuous"), Node("d1", 1, "continuous")],
+                        [Node("a", 1, "continuous")], tied=[("d0", "d1")])
+    g = torch.Generator().manual_seed(0)
+    n = 800
+    x, d0, a = torch.randn(3, n, 1, generator=g)
+    d1 = torch.zeros(n, 1)
+    nxt = torch.cat([x - torch.tanh(2 * d0), d0 + a, d1], -1)
+    data = TensorDict({"observation": torch.cat([x, d0, d1], -1), "action": a, ("next", "observation"): nxt}, [n])
+    plain = discover(data, layout, conditioning="all")
+    mirrored = discover(data, layout, conditioning="all", tied_sources=True)
+    assert set(plain.parents("x")) == {"x", "d0"}
+    assert set(mirrored.parents("x")) == {"x", "d0", "d1"}
+    # only the untied target's column changes; tied targets were already mirrored
+    changed = torch.nonzero(mirrored.adjacency != plain.adjacency).tolist()
+    assert changed == [[layout.index("d1"), layout.index("x")]]
+    with pytest.raises(ValueError, match="tied_sources must be True or False"):
+        discover(data, layout, tied_sources="yes")

@@ -76,6 +76,16 @@ def test_layout_dimensions_and_registration():
             assert f"grader/Stack-{s}-{split}-v0" in ids
 
 
+def test_true_graph_is_a_fixed_point_of_tying():
+    # Instances of a tied type are exchangeable in the true dynamics: tying targets and the
+    # sources of untied targets (CausalGraph.tied(sources=True), discover(tied_sources=True))
+    # adds no edge to the true graph.
+    g = StackEnv().true_graph
+    assert g.layout.tied
+    assert torch.equal(g.tied().adjacency, g.adjacency)
+    assert torch.equal(g.tied(sources=True).adjacency, g.adjacency)
+
+
 def test_true_graph_is_the_two_chains():
     env = StackEnv()
     lay = env.node_layout

@@ -1,6 +1,7 @@
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 from gymnasium.utils.env_checker import check_env
 from minigrid.minigrid_env import MiniGridEnv
 from scipy.stats import chi2_contingency
@@ -35,6 +36,16 @@ def test_minigrid_step_equals_pure_transition():
                 assert np.array_equal(env._codes(), env.batch_transition(codes[None], [a])[0]), (setting, ep, t, a)
                 if term or trunc:
                     break
+
+
+def test_true_graph_is_a_fixed_point_of_tying():
+    # Instances of a tied type are exchangeable in the true dynamics: tying targets and the
+    # sources of untied targets (CausalGraph.tied(sources=True), discover(tied_sources=True))
+    # adds no edge to the true graph.
+    g = UnlockEnv().true_graph
+    assert g.layout.tied
+    assert torch.equal(g.tied().adjacency, g.adjacency)
+    assert torch.equal(g.tied(sources=True).adjacency, g.adjacency)
 
 
 def test_true_graph_matches_the_rules():

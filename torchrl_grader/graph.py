@@ -342,7 +342,7 @@ class CausalGraph:
         self._version += 1
         return self
 
-    def tied(self) -> "CausalGraph":
+    def tied(self, sources: bool = False) -> "CausalGraph":
         """A new graph where every instance of a tied node type (``layout.tied``) has the union of
         the instances' parent sets, mapped to itself: an edge ``s -> t_k`` becomes ``s -> t_j`` for
         every instance ``j`` when ``s`` is untied, and an edge ``s_i -> t_k`` from instance ``i``
@@ -351,12 +351,23 @@ class CausalGraph:
         same offset (``i = k - 1``: Stack's "slot below"). With two instances per group an edge
         between different instances has no other image. Without tied groups, a copy.
 
+        With ``sources=True``, also the *sources* of untied targets: an edge ``s_i -> t`` from an
+        instance of a tied group into an untied target ``t`` becomes ``s_j -> t`` for every
+        instance ``j`` (the instances are exchangeable for ``t``: Crash's ego brakes for either
+        pedestrian, Unlock's agent is blocked by either door). Data where the other instances never
+        vary (Crash-C's training split: one pedestrian, the second slot absent) cannot show those
+        edges, and a model without them ignores the second instance when it appears at test. Every
+        env's true graph here is a fixed point of this rule (``tests/test_graph.py``).
+
         Examples:
             >>> layout = NodeLayout([Node("x", 2), Node("d0", 2), Node("d1", 2)], [Node("u", 2)],
             ...                     tied=[("d0", "d1")])
             >>> g = CausalGraph.from_edges(layout, [("x", "d0"), ("d0", "d0"), ("u", "d0")]).tied()
             >>> sorted(e for e in g.edges() if e[1] == "d1")
             [('d1', 'd1'), ('u', 'd1'), ('x', 'd1')]
+            >>> h = CausalGraph.from_edges(layout, [("d0", "x")])  # x reads the first instance only
+            >>> h.tied().parents("x"), h.tied(sources=True).parents("x")
+            (['d0'], ['d0', 'd1'])
         """
         adj = self.adjacency.clone()
         names = self.layout.source_names
@@ -377,6 +388,14 @@ class CausalGraph:
                 else:
                     for j in range(len(groups[gt])):
                         adj[s, names.index(groups[gt][j])] = True
+        if sources:
+            for t in range(self.layout.num_state):
+                if names[t] in member:
+                    continue
+                for s in torch.nonzero(self.adjacency[:, t]).flatten().tolist():
+                    if names[s] in member:
+                        for other in groups[member[names[s]][0]]:
+                            adj[names.index(other), t] = True
         return CausalGraph(self.layout, adj)
 
     def clone(self) -> "CausalGraph":

@@ -194,6 +194,7 @@ def discover(
     rare_test: str = "regression",
     rare_permutations: int = 999,
     min_effect: float = 0.0,
+    tied_sources: bool = False,
 ) -> CausalGraph:
     """Estimates the transition causal graph from a batch of transitions.
 
@@ -324,6 +325,10 @@ def discover(
             that a correlated non-parent can explain, with n = 2000 at p far below ``eta`` but with
             a tiny effect. Default 0 (off: the paper's rule). Measured on Crash (README,
             "Discovery", "Effect sizes").
+        tied_sources (bool): with tied node groups, the result is ``CausalGraph.tied(sources=True)``:
+            an untied target that reads one instance of a tied type reads every instance (Crash's
+            ego brakes for either pedestrian; Crash-C's training data never show the second one).
+            Default False (:meth:`CausalGraph.tied`, target instances only).
 
     Tests. All-categorical layouts use the chi-square tests of
     :mod:`~torchrl_grader.discovery.independence` (unchanged). Any pair that involves a continuous
@@ -383,6 +388,8 @@ def discover(
     if min_effect and layout.all_categorical and categorical_pairs == "chi2":
         raise ValueError("min_effect needs the regression test: an all-categorical layout uses the chi-square "
                          "test unless categorical_pairs='regression'.")
+    if not isinstance(tied_sources, bool):
+        raise ValueError(f"tied_sources must be True or False, got {tied_sources!r}.")
     pvalues, effect = independence_pvalues(
         data, layout, test=test, statistic=statistic, correction=correction, min_samples=min_samples,
         categorical_pairs=categorical_pairs, num_features=num_features, z_features=z_features, folds=folds,
@@ -440,7 +447,7 @@ def discover(
     graph = CausalGraph(layout, keep)
     # Instances of a tied node type share their mechanism: each gets the union of their parent
     # sets (an object absent from the data, e.g. a second door, inherits the first one's).
-    return graph.tied() if layout.tied else graph
+    return graph.tied(sources=tied_sources) if layout.tied else graph
 
 
 def rare_event_edges(data: TensorDictBase, layout: NodeLayout, min_events: int) -> torch.Tensor:

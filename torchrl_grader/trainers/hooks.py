@@ -72,6 +72,8 @@ class CausalDiscoveryHook(TrainerHookBase):
         min_effect (float): ``discover``'s smallest effect size of a regression-tested edge (the
             share of the target's variance the source explains beyond the conditioning set).
             Default 0 (off).
+        tied_sources (bool): ``discover``'s rule for untied targets of tied sources (every instance
+            of a tied type read when one is; :meth:`CausalGraph.tied` with ``sources=True``). Default False.
         oracle_columns (sequence of str): an ablation, not a discovery rule: after every discovery
             the parents of these state nodes are replaced by their parents in ``true_graph``
             (required), the rest of the graph stays discovered. It tells which discovered parent
@@ -122,6 +124,7 @@ class CausalDiscoveryHook(TrainerHookBase):
         rare_test: str = "regression",
         min_effect: float = 0.0,
         oracle_columns: Sequence[str] = (),
+        tied_sources: bool = False,
     ):
         if every_episodes < 1:
             raise ValueError(f"every_episodes must be >= 1, got {every_episodes}.")
@@ -146,6 +149,7 @@ class CausalDiscoveryHook(TrainerHookBase):
         self.rare_test = rare_test
         self.min_effect = min_effect
         self.oracle_columns = tuple(oracle_columns)
+        self.tied_sources = tied_sources
         if self.oracle_columns:
             if true_graph is None:
                 raise ValueError("oracle_columns needs true_graph: the named targets' parents are read from it.")
@@ -199,7 +203,8 @@ class CausalDiscoveryHook(TrainerHookBase):
                             conditioning=self.conditioning, interactions=self.interactions, refine=self.refine,
                             rare_events=self.rare_events,
                             rare_data=self.older() if self.rare_pool == "buffer" else None,
-                            rare_slack=self.rare_slack, rare_test=self.rare_test, min_effect=self.min_effect)
+                            rare_slack=self.rare_slack, rare_test=self.rare_test, min_effect=self.min_effect,
+                            tied_sources=self.tied_sources)
         if self.oracle_columns:
             adjacency = estimate.adjacency.clone()
             for name in self.oracle_columns:

@@ -13,5 +13,6 @@ rare_pool: window     # window | buffer: a rare target's events among the buffer
 rare_slack: 0.0       # with rare_events=test: level max(eta, slack * attainable p-value) for rare targets with few events
 rare_test: regression # with rare_events=test: regression | permutation (energy-distance permutation test of a rare target's sources) | either
 min_effect: 0.0       # regression-tested edges also need this effect size (share of the target's variance; README, Discovery)
+tied_sources: false   # an untied target reading one instance of a tied type reads all (README, Crash)
 oracle_columns: []    # ablation: these state nodes' parents taken from the true graph after every discovery (README, Crash)
 offline_episodes: 100 # random-policy episodes for graph_mode=offline
