@@ -1,13 +1,14 @@
 """Does an untied target generalise to a second instance of a tied parent type it never saw vary?
 
-    python benchmarks/tied_composition.py              # about 4 min on one core of the project CPU
-    python benchmarks/tied_composition.py --steps 500  # quicker, noisier
+    python benchmarks/tied_composition.py              # about 6 min on one core of the project CPU
+    python benchmarks/tied_composition.py --steps 1000 # quicker, the models under-fitted
 
 Crash-C's question in miniature. State ``x`` (untied, like the ego's velocity) and two tied
 instances ``d0``, ``d1`` (like the pedestrians); ``x' = x - f(d0) - f(d1)`` with a bump
 ``f(d) = exp(-4 (d - 2)^2)`` (the ego brakes for a pedestrian in a band ahead), ``d_k' = d_k + a``.
 The training data hold one instance (``d1`` absent: zeros, as Crash's absent pedestrian; ``f(0)``
-is about 0), the test data two. ``CausalWorldModel`` (hidden 32, Adam 1e-3, batch 256) is fitted
+is about 0), the test data two. ``CausalWorldModel`` (hidden 32, Adam 3e-3, batch 256, 6000 steps:
+the training MSE is then below 1e-4) is fitted
 on the training data with ``x`` reading
 
 * ``d0`` only (what discovery finds: ``d1`` never varies), or
@@ -47,12 +48,12 @@ def transitions(n: int, second: bool, generator: torch.Generator) -> TensorDict:
                        ("next", "observation"): torch.cat([nx, d0 + a, nd1], -1)}, [n])
 
 
-def fit(graph: CausalGraph, data: TensorDict, steps: int, seed: int) -> CausalWorldModel:
+def fit(graph: CausalGraph, data: TensorDict, steps: int, seed: int, lr: float) -> CausalWorldModel:
     torch.manual_seed(seed)
     model = CausalWorldModel(LAYOUT, graph, hidden_size=32)
     model.set_normalization(data["observation"], data["action"], data["next", "observation"])
     loss_fn = CausalWorldModelLoss(model)
-    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
     g = torch.Generator().manual_seed(seed)
     for _ in range(steps):
         batch = data[torch.randint(data.shape[0], (256,), generator=g)]
@@ -66,11 +67,14 @@ def fit(graph: CausalGraph, data: TensorDict, steps: int, seed: int) -> CausalWo
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--steps", type=int, default=3000, help="gradient steps per model (default 3000)")
+    p.add_argument("--steps", type=int, default=6000, help="gradient steps per model (default 6000)")
+    p.add_argument("--lr", type=float, default=3e-3, help="Adam learning rate (default 3e-3)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
     if args.steps < 1:
         p.error("--steps must be >= 1")
+    if not args.lr > 0:
+        p.error("--lr must be > 0")
     torch.set_num_threads(1)
     g = torch.Generator().manual_seed(args.seed)
     one, two, test = transitions(4000, False, g), transitions(4000, True, g), transitions(2000, True, g)
@@ -86,12 +90,14 @@ def main() -> None:
     ]
     for name, edges, data in cases:
         start = time.perf_counter()
-        model = fit(CausalGraph.from_edges(LAYOUT, edges + MOVES), data, args.steps, args.seed)
+        model = fit(CausalGraph.from_edges(LAYOUT, edges + MOVES), data, args.steps, args.seed, args.lr)
         with torch.no_grad():
             pred = model(test.clone())["predicted_observation"][:, 0]
+            fitted = model(data.clone())["predicted_observation"][:, 0]
+        train_mse = float(((fitted - data["next", "observation"][:, 0]) ** 2).mean())
         mse = float(((pred - nxt) ** 2).mean())
         drop, true_drop = float((without_d1 - pred)[near].mean()), float((without_d1 - nxt)[near].mean())
-        print(f"{name}: test MSE {mse:.4f}; drop from d1 where f(d1) > 0.5: predicted {drop:.3f}, "
+        print(f"{name}: training MSE {train_mse:.5f}, test MSE {mse:.4f}; drop from d1 where f(d1) > 0.5: predicted {drop:.3f}, "
               f"true {true_drop:.3f} ({time.perf_counter() - start:.0f} s)", flush=True)
 
 
