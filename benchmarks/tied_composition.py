@@ -17,6 +17,20 @@ on the training data with ``x`` reading
 and, for reference, with the true graph on two-instance training data. Printed per model: the test
 MSE of ``x'``, and on the test rows where ``f(d1) > 0.5`` the mean drop of ``x'`` that the model
 attributes to ``d1`` against the true one (0 for a model that ignores ``d1``).
+
+Then a design that ``CausalWorldModel`` does not have, in plain PyTorch (:class:`InstanceSum`): one
+GRU pass per instance from the same start state (``h_0 = E(x)``, input ``E(d_k)``, shared weights)
+and the predicted changes summed, ``x' = x + sum_k D(h^k)``. It is fitted on the same one-instance
+data with the absent instance encoded three ways:
+
+* ``d1 = 0``: inside the support of the present ``d0`` (uniform on ``[0, 4]``), where ``f`` is 0;
+* ``d1 = -3``: outside it (``f(-3)`` is 0 too);
+* ``d1 = 0`` plus a presence input ``p_k`` (1 present, 0 absent) read with ``d_k``: as Crash's
+  ``crash{k}`` node, whose *absent* value a present pedestrian never takes.
+
+A one-instance training set fixes ``D(h^0) + D(h^1)`` only: a per-instance change is identified up
+to a constant that moves from one instance to the other, unless the absent input also occurs as
+a present one (the first encoding). So the sum is expected to carry over only there.
 """
 from __future__ import annotations
 
@@ -25,6 +39,7 @@ import time
 
 import torch
 from tensordict import TensorDict
+from torch import nn
 
 from torchrl_grader import CausalGraph, CausalWorldModel, CausalWorldModelLoss, Node, NodeLayout
 
@@ -65,6 +80,45 @@ def fit(graph: CausalGraph, data: TensorDict, steps: int, seed: int, lr: float) 
     return model
 
 
+class InstanceSum(nn.Module):
+    """``x' = x + sum_k D(GRUCell(E_d(in_k), E_x(x)))``: one pass per instance, shared weights."""
+
+    def __init__(self, in_size: int, hidden: int = 32):
+        super().__init__()
+        self.enc_x, self.enc_d = nn.Linear(1, hidden), nn.Linear(in_size, hidden)
+        self.cell, self.dec = nn.GRUCell(hidden, hidden), nn.Linear(hidden, 1)
+
+    def forward(self, x: torch.Tensor, instances: list[torch.Tensor]) -> torch.Tensor:
+        h0 = torch.tanh(self.enc_x(x))
+        return x + sum(self.dec(self.cell(torch.tanh(self.enc_d(d)), h0)) for d in instances)
+
+
+def instance_inputs(obs: torch.Tensor, absent: str) -> list[torch.Tensor]:
+    """Per-instance inputs of :class:`InstanceSum`; a row's ``d1`` is absent where it is exactly 0."""
+    d0, d1 = obs[:, 1:2], obs[:, 2:3]
+    present1 = (d1 != 0).to(obs.dtype)
+    if absent == "zero":
+        return [d0, d1]
+    if absent == "outside":
+        return [d0, torch.where(present1.bool(), d1, torch.full_like(d1, -3.0))]
+    return [torch.cat([d0, torch.ones_like(d0)], -1), torch.cat([d1, present1], -1)]  # "flag"
+
+
+def fit_instance_sum(data: TensorDict, absent: str, steps: int, seed: int, lr: float) -> InstanceSum:
+    torch.manual_seed(seed)
+    model = InstanceSum(2 if absent == "flag" else 1)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    g = torch.Generator().manual_seed(seed)
+    obs, target = data["observation"], data["next", "observation"][:, :1]
+    for _ in range(steps):
+        idx = torch.randint(obs.shape[0], (256,), generator=g)
+        loss = ((model(obs[idx, :1], instance_inputs(obs[idx], absent)) - target[idx]) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return model
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--steps", type=int, default=6000, help="gradient steps per model (default 6000)")
@@ -99,6 +153,19 @@ def main() -> None:
         drop, true_drop = float((without_d1 - pred)[near].mean()), float((without_d1 - nxt)[near].mean())
         print(f"{name}: training MSE {train_mse:.5f}, test MSE {mse:.4f}; drop from d1 where f(d1) > 0.5: predicted {drop:.3f}, "
               f"true {true_drop:.3f} ({time.perf_counter() - start:.0f} s)", flush=True)
+    for absent, what in (("zero", "absent d1 = 0 (inside d0's support)"), ("outside", "absent d1 = -3 (outside it)"),
+                         ("flag", "absent d1 = 0 with a presence input")):
+        start = time.perf_counter()
+        model = fit_instance_sum(one, absent, args.steps, args.seed, args.lr)
+        with torch.no_grad():
+            pred = model(obs[:, :1], instance_inputs(obs, absent))[:, 0]
+            fitted = model(one["observation"][:, :1], instance_inputs(one["observation"], absent))[:, 0]
+        train_mse = float(((fitted - one["next", "observation"][:, 0]) ** 2).mean())
+        mse = float(((pred - nxt) ** 2).mean())
+        drop = float((without_d1 - pred)[near].mean())
+        print(f"InstanceSum (plain PyTorch), {what}, one-instance training: training MSE {train_mse:.5f}, "
+              f"test MSE {mse:.4f}; drop from d1 where f(d1) > 0.5: predicted {drop:.3f}, true {true_drop:.3f} "
+              f"({time.perf_counter() - start:.0f} s)", flush=True)
 
 
 if __name__ == "__main__":
