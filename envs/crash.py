@@ -396,8 +396,14 @@ class CrashEnv(gym.Env):
             return False
         return not _segment_hits_rectangle(ego.position, position, self.cars[0])
 
+    def seen_pedestrians(self) -> tuple[bool, bool]:
+        """Which pedestrians the ego's sensor detects in the current state (an absent one never):
+        the ego brakes at the next step if either is. For diagnostics, e.g.
+        ``recipes/crash_braking.py``."""
+        return tuple(self._present(k) and self._detects(ped.position) for k, ped in enumerate(self.peds))
+
     def _ego_sees_a_pedestrian(self) -> bool:
-        return any(self._present(k) and self._detects(ped.position) for k, ped in enumerate(self.peds))
+        return any(self.seen_pedestrians())
 
     def _simulate(self, action: np.ndarray) -> None:
         ego = self.ego

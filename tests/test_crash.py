@@ -150,10 +150,19 @@ def test_car1_blocks_the_view_and_a_hidden_pedestrian_is_hit():
     state[12:16] = [5.0, 4.0, 0.0, 0.0]  # Car 1 between them
     env.set_state(state)
     assert not env._ego_sees_a_pedestrian()
+    assert env.seen_pedestrians() == (False, False)
     assert env.transition(state, np.zeros(8))[2] > 6.0 - 1e-9  # no braking
     state[12:14] = [-20.0, 4.0]  # Car 1 elsewhere
     env.set_state(state)
     assert env._ego_sees_a_pedestrian()
+    assert env.seen_pedestrians() == (True, False)  # the second slot is absent in setting I
+    state[8:10] = state[4:6]  # an absent pedestrian is never seen, wherever its slot says it is
+    env.set_state(state)
+    assert env.seen_pedestrians() == (True, False)
+    state[27:30] = [1.0, 0.0, 0.0]  # ... and a present one there is
+    env.set_state(state)
+    assert env.seen_pedestrians() == (True, True)
+    state[8:10], state[27:30] = 0.0, [0.0, 0.0, 1.0]  # absent again
     assert env.transition(state, np.zeros(8))[2] < 6.0  # brakes
     # a hidden pedestrian stepping out in front: the ego cannot stop and hits it
     env.reset(seed=0)
