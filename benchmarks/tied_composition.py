@@ -26,7 +26,8 @@ data with the absent instance encoded three ways:
 * ``d1 = 0``: inside the support of the present ``d0`` (uniform on ``[0, 4]``), where ``f`` is 0;
 * ``d1 = -3``: outside it (``f(-3)`` is 0 too);
 * ``d1 = 0`` plus a presence input ``p_k`` (1 present, 0 absent) read with ``d_k``: as Crash's
-  ``crash{k}`` node, whose *absent* value a present pedestrian never takes.
+  ``crash{k}`` node, whose *absent* value a present pedestrian never takes;
+* left out of the sum (``x' = x + sum_k p_k D(h^k)``): the model is told which instances are absent.
 
 A one-instance training set fixes ``D(h^0) + D(h^1)`` only: a per-instance change is identified up
 to a constant that moves from one instance to the other, unless the absent input also occurs as
@@ -88,9 +89,12 @@ class InstanceSum(nn.Module):
         self.enc_x, self.enc_d = nn.Linear(1, hidden), nn.Linear(in_size, hidden)
         self.cell, self.dec = nn.GRUCell(hidden, hidden), nn.Linear(hidden, 1)
 
-    def forward(self, x: torch.Tensor, instances: list[torch.Tensor]) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, instances: list[torch.Tensor], present: list[torch.Tensor] | None = None) -> torch.Tensor:
         h0 = torch.tanh(self.enc_x(x))
-        return x + sum(self.dec(self.cell(torch.tanh(self.enc_d(d)), h0)) for d in instances)
+        changes = [self.dec(self.cell(torch.tanh(self.enc_d(d)), h0)) for d in instances]
+        if present is not None:  # absent instances contribute nothing
+            changes = [c * p for c, p in zip(changes, present)]
+        return x + sum(changes)
 
 
 def instance_inputs(obs: torch.Tensor, absent: str) -> list[torch.Tensor]:
@@ -101,7 +105,16 @@ def instance_inputs(obs: torch.Tensor, absent: str) -> list[torch.Tensor]:
         return [d0, d1]
     if absent == "outside":
         return [d0, torch.where(present1.bool(), d1, torch.full_like(d1, -3.0))]
+    if absent == "masked":
+        return [d0, d1]
     return [torch.cat([d0, torch.ones_like(d0)], -1), torch.cat([d1, present1], -1)]  # "flag"
+
+
+def instance_presence(obs: torch.Tensor, absent: str) -> list[torch.Tensor] | None:
+    """Presence masks of the ``masked`` encoding (``None`` for the others)."""
+    if absent != "masked":
+        return None
+    return [torch.ones_like(obs[:, 1:2]), (obs[:, 2:3] != 0).to(obs.dtype)]
 
 
 def fit_instance_sum(data: TensorDict, absent: str, steps: int, seed: int, lr: float) -> InstanceSum:
@@ -112,7 +125,8 @@ def fit_instance_sum(data: TensorDict, absent: str, steps: int, seed: int, lr: f
     obs, target = data["observation"], data["next", "observation"][:, :1]
     for _ in range(steps):
         idx = torch.randint(obs.shape[0], (256,), generator=g)
-        loss = ((model(obs[idx, :1], instance_inputs(obs[idx], absent)) - target[idx]) ** 2).mean()
+        pred = model(obs[idx, :1], instance_inputs(obs[idx], absent), instance_presence(obs[idx], absent))
+        loss = ((pred - target[idx]) ** 2).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -154,12 +168,14 @@ def main() -> None:
         print(f"{name}: training MSE {train_mse:.5f}, test MSE {mse:.4f}; drop from d1 where f(d1) > 0.5: predicted {drop:.3f}, "
               f"true {true_drop:.3f} ({time.perf_counter() - start:.0f} s)", flush=True)
     for absent, what in (("zero", "absent d1 = 0 (inside d0's support)"), ("outside", "absent d1 = -3 (outside it)"),
-                         ("flag", "absent d1 = 0 with a presence input")):
+                         ("flag", "absent d1 = 0 with a presence input"),
+                         ("masked", "absent d1 left out of the sum")):
         start = time.perf_counter()
         model = fit_instance_sum(one, absent, args.steps, args.seed, args.lr)
         with torch.no_grad():
-            pred = model(obs[:, :1], instance_inputs(obs, absent))[:, 0]
-            fitted = model(one["observation"][:, :1], instance_inputs(one["observation"], absent))[:, 0]
+            pred = model(obs[:, :1], instance_inputs(obs, absent), instance_presence(obs, absent))[:, 0]
+            o1 = one["observation"]
+            fitted = model(o1[:, :1], instance_inputs(o1, absent), instance_presence(o1, absent))[:, 0]
         train_mse = float(((fitted - one["next", "observation"][:, 0]) ** 2).mean())
         mse = float(((pred - nxt) ** 2).mean())
         drop = float((without_d1 - pred)[near].mean())
