@@ -32,6 +32,13 @@ data with the absent instance encoded three ways:
 A one-instance training set fixes ``D(h^0) + D(h^1)`` only: a per-instance change is identified up
 to a constant that moves from one instance to the other, unless the absent input also occurs as
 a present one (the first encoding). So the sum is expected to carry over only there.
+
+Last, the library's answer, ``CausalWorldModel(instance_pool=...)`` (the layout gets presence
+nodes ``p0``, ``p1``, tied, with ``absent=("p0", 1)``; ``x`` reads ``d0`` only, as discovery finds
+it): one pass per present instance, pooled by ``"largest"`` (the pass that changes ``x`` most) or
+``"mean"``. With ``--task max`` the data follow ``x' = x - max_k f(d_k)`` instead (a car brakes
+once for whichever pedestrian is in its way: Crash's rule), where ``"largest"`` is the exact
+pooling; on the default ``--task sum`` it is exact unless both bumps are active at once.
 """
 from __future__ import annotations
 
@@ -47,26 +54,46 @@ from torchrl_grader import CausalGraph, CausalWorldModel, CausalWorldModelLoss, 
 LAYOUT = NodeLayout([Node("x", 1, "continuous"), Node("d0", 1, "continuous"), Node("d1", 1, "continuous")],
                     [Node("a", 1, "continuous")], tied=[("d0", "d1")])
 MOVES = [("d0", "d0"), ("a", "d0"), ("d1", "d1"), ("a", "d1")]
+# The same scene with presence nodes (0 present, 1 absent) for CausalWorldModel(instance_pool=...).
+POOL_LAYOUT = NodeLayout(
+    [Node("x", 1, "continuous"), Node("d0", 1, "continuous"), Node("d1", 1, "continuous"), Node("p0", 2), Node("p1", 2)],
+    [Node("a", 1, "continuous")], tied=[("d0", "d1"), ("p0", "p1")], absent=("p0", 1))
+POOL_EDGES = [("x", "x"), ("d0", "x"), ("p0", "p0"), ("p1", "p1")] + MOVES
 
 
 def bump(d: torch.Tensor) -> torch.Tensor:
     return torch.exp(-4.0 * (d - 2.0) ** 2)
 
 
-def transitions(n: int, second: bool, generator: torch.Generator) -> TensorDict:
+def transitions(n: int, second: bool, generator: torch.Generator, task: str = "sum") -> TensorDict:
+    """``n`` transitions (``second``: both instances present); ``task`` ``"sum"``: ``x`` drops by
+    ``f(d0) + f(d1)``, ``"max"``: by ``max(f(d0), f(d1))``."""
+    if task not in ("sum", "max"):
+        raise ValueError(f"task must be 'sum' or 'max', got {task!r}.")
     x = torch.randn(n, 1, generator=generator)
     d0 = 4.0 * torch.rand(n, 1, generator=generator)
     a = torch.rand(n, 1, generator=generator) - 0.5
     d1 = 4.0 * torch.rand(n, 1, generator=generator) if second else torch.zeros(n, 1)
-    nx = x - bump(d0) - (bump(d1) if second else 0.0)
+    f1 = bump(d1) if second else torch.zeros(n, 1)
+    nx = x - (bump(d0) + f1 if task == "sum" else torch.maximum(bump(d0), f1))
     nd1 = d1 + a if second else d1
     return TensorDict({"observation": torch.cat([x, d0, d1], -1), "action": a,
                        ("next", "observation"): torch.cat([nx, d0 + a, nd1], -1)}, [n])
 
 
-def fit(graph: CausalGraph, data: TensorDict, steps: int, seed: int, lr: float) -> CausalWorldModel:
+def with_presence(data: TensorDict, second: bool) -> TensorDict:
+    """``data`` in :data:`POOL_LAYOUT`: presence nodes appended (``p1`` absent unless ``second``)."""
+    n = data.shape[0]
+    p = torch.cat([torch.tensor([[1.0, 0.0]]).expand(n, 2),
+                   torch.tensor([[1.0, 0.0] if second else [0.0, 1.0]]).expand(n, 2)], -1)
+    return TensorDict({"observation": torch.cat([data["observation"], p], -1), "action": data["action"],
+                       ("next", "observation"): torch.cat([data["next", "observation"], p], -1)}, [n])
+
+
+def fit(graph: CausalGraph, data: TensorDict, steps: int, seed: int, lr: float,
+        instance_pool: str | None = None) -> CausalWorldModel:
     torch.manual_seed(seed)
-    model = CausalWorldModel(LAYOUT, graph, hidden_size=32)
+    model = CausalWorldModel(graph.layout, graph, hidden_size=32, instance_pool=instance_pool)
     model.set_normalization(data["observation"], data["action"], data["next", "observation"])
     loss_fn = CausalWorldModelLoss(model)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
@@ -138,6 +165,9 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=6000, help="gradient steps per model (default 6000)")
     p.add_argument("--lr", type=float, default=3e-3, help="Adam learning rate (default 3e-3)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--task", choices=("sum", "max"), default="sum",
+                   help="x drops by the sum (default) or the max of the two bumps")
+    p.add_argument("--only-pool", action="store_true", help="fit only the instance_pool models")
     args = p.parse_args()
     if args.steps < 1:
         p.error("--steps must be >= 1")
@@ -145,7 +175,8 @@ def main() -> None:
         p.error("--lr must be > 0")
     torch.set_num_threads(1)
     g = torch.Generator().manual_seed(args.seed)
-    one, two, test = transitions(4000, False, g), transitions(4000, True, g), transitions(2000, True, g)
+    one, two, test = (transitions(4000, False, g, args.task), transitions(4000, True, g, args.task),
+                      transitions(2000, True, g, args.task))
     obs, nxt = test["observation"], test["next", "observation"][:, 0]
     without_d1 = obs[:, 0] - bump(obs[:, 1])  # x' if d1 had no effect
     near = bump(obs[:, 2]) > 0.5
@@ -156,7 +187,7 @@ def main() -> None:
         ("x reads d0, d1 (tied_sources), one-instance training", [("x", "x"), ("d0", "x"), ("d1", "x")], one),
         ("x reads d0, d1, two-instance training (reference)", [("x", "x"), ("d0", "x"), ("d1", "x")], two),
     ]
-    for name, edges, data in cases:
+    for name, edges, data in ([] if args.only_pool else cases):
         start = time.perf_counter()
         model = fit(CausalGraph.from_edges(LAYOUT, edges + MOVES), data, args.steps, args.seed, args.lr)
         with torch.no_grad():
@@ -167,9 +198,9 @@ def main() -> None:
         drop, true_drop = float((without_d1 - pred)[near].mean()), float((without_d1 - nxt)[near].mean())
         print(f"{name}: training MSE {train_mse:.5f}, test MSE {mse:.4f}; drop from d1 where f(d1) > 0.5: predicted {drop:.3f}, "
               f"true {true_drop:.3f} ({time.perf_counter() - start:.0f} s)", flush=True)
-    for absent, what in (("zero", "absent d1 = 0 (inside d0's support)"), ("outside", "absent d1 = -3 (outside it)"),
-                         ("flag", "absent d1 = 0 with a presence input"),
-                         ("masked", "absent d1 left out of the sum")):
+    for absent, what in ([] if args.only_pool else (
+            ("zero", "absent d1 = 0 (inside d0's support)"), ("outside", "absent d1 = -3 (outside it)"),
+            ("flag", "absent d1 = 0 with a presence input"), ("masked", "absent d1 left out of the sum"))):
         start = time.perf_counter()
         model = fit_instance_sum(one, absent, args.steps, args.seed, args.lr)
         with torch.no_grad():
@@ -181,6 +212,21 @@ def main() -> None:
         drop = float((without_d1 - pred)[near].mean())
         print(f"InstanceSum (plain PyTorch), {what}, one-instance training: training MSE {train_mse:.5f}, "
               f"test MSE {mse:.4f}; drop from d1 where f(d1) > 0.5: predicted {drop:.3f}, true {true_drop:.3f} "
+              f"({time.perf_counter() - start:.0f} s)", flush=True)
+    one_p, test_p = with_presence(one, False), with_presence(test, True)
+    for pool in ("largest", "mean"):
+        start = time.perf_counter()
+        model = fit(CausalGraph.from_edges(POOL_LAYOUT, POOL_EDGES), one_p, args.steps, args.seed, args.lr,
+                    instance_pool=pool)
+        with torch.no_grad():
+            pred = model(test_p.clone())["predicted_observation"][:, 0]
+            fitted = model(one_p.clone())["predicted_observation"][:, 0]
+        train_mse = float(((fitted - one_p["next", "observation"][:, 0]) ** 2).mean())
+        mse = float(((pred - nxt) ** 2).mean())
+        drop = float((without_d1 - pred)[near].mean())
+        print(f"CausalWorldModel(instance_pool={pool!r}), x reads d0, one-instance training: training MSE "
+              f"{train_mse:.5f}, test MSE {mse:.4f}; drop from d1 where f(d1) > 0.5: predicted {drop:.3f}, "
+              f"true {true_drop if not args.only_pool else float((without_d1 - nxt)[near].mean()):.3f} "
               f"({time.perf_counter() - start:.0f} s)", flush=True)
 
 

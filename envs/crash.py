@@ -341,7 +341,10 @@ class CrashEnv(gym.Env):
             state += [Node(f"{obj}_pos", 2, "continuous"), Node(f"{obj}_vel", 2, "continuous")]
         state += [Node("crash0", 3), Node("crash1", 3)]
         action = [Node(f"{obj}_act", 2, "continuous") for obj in ("ped", "car1", "car2", "car3")]
-        return NodeLayout(state, action, tied=[("ped0_pos", "ped1_pos"), ("ped0_vel", "ped1_vel"), ("crash0", "crash1")])
+        # ``absent``: crash{k} == 2 marks pedestrian k as missing (CausalWorldModel's instance_pool
+        # leaves it out of the ego's prediction).
+        return NodeLayout(state, action, tied=[("ped0_pos", "ped1_pos"), ("ped0_vel", "ped1_vel"), ("crash0", "crash1")],
+                          absent=("crash0", ABSENT))
 
     @property
     def true_graph(self) -> CausalGraph:

@@ -82,7 +82,8 @@ def build_world_model(cfg: DictConfig, layout, graph: CausalGraph):
     baselines' (``recipes/config/method/*.yaml`` select them)."""
     kind = cfg.model.kind
     if kind == "gru":
-        return CausalWorldModel(layout, graph, hidden_size=cfg.model.hidden_size)
+        return CausalWorldModel(layout, graph, hidden_size=cfg.model.hidden_size,
+                                instance_pool=cfg.model.get("instance_pool", None))
     if kind in ("ensemble", "rgcn") and cfg.graph_mode not in ("full", "random_policy"):
         # These models read no graph: a discovered or true graph would only be reported, not used.
         raise ValueError(f"model.kind={kind!r} uses no graph; it needs graph_mode=full, got {cfg.graph_mode!r}.")

@@ -80,6 +80,12 @@ class NodeLayout:
             :class:`~torchrl_grader.CausalWorldModel`, and :func:`~torchrl_grader.discover` gives
             every instance the union of the instances' parent sets (:meth:`CausalGraph.tied`). This
             is how a model trained with one object handles two at test time (composition).
+        absent (tuple of (str, int), optional): ``(node, value)``: a categorical member of a tied
+            group and the value that marks its object as *absent* (e.g. Crash's ``("crash0", 2)``: a
+            missing pedestrian). Instance ``k`` of every tied group (its ``k``-th member) belongs to
+            an absent object when the ``k``-th member of ``node``'s group takes ``value``.
+            :class:`~torchrl_grader.CausalWorldModel` with ``instance_pool`` leaves absent objects
+            out of an untied target's prediction. Default ``None`` (every object always present).
 
     Examples:
         >>> layout = NodeLayout([Node("a", 3), Node("b", 3)], [Node("act", 6)])
@@ -89,7 +95,8 @@ class NodeLayout:
         ['a', 'b', 'act']
     """
 
-    def __init__(self, state: Sequence[Node], action: Sequence[Node], *, tied: Sequence[Sequence[str]] = ()):
+    def __init__(self, state: Sequence[Node], action: Sequence[Node], *, tied: Sequence[Sequence[str]] = (),
+                 absent: "tuple[str, int] | None" = None):
         state, action = tuple(state), tuple(action)
         if not state:
             raise ValueError("A NodeLayout needs at least one state node.")
@@ -117,6 +124,20 @@ class NodeLayout:
             kinds = {(by_name[g].kind, by_name[g].size) for g in group}
             if len(kinds) > 1:
                 raise ValueError(f"Tied nodes must share kind and size; {group} have {sorted(kinds)}.")
+        self.absent: tuple[str, int] | None = None
+        if absent is not None:
+            if not isinstance(absent, (tuple, list)) or len(absent) != 2 or not isinstance(absent[0], str):
+                raise ValueError(f"absent must be a (node name, value) pair, got {absent!r}.")
+            name, value = absent
+            group = next((g for g in self.tied if name in g), None)
+            if group is None:
+                raise ValueError(f"absent={absent!r}: {name!r} is not a member of a tied group {list(self.tied)}.")
+            if not by_name[name].is_categorical:
+                raise ValueError(f"absent={absent!r}: {name!r} is {by_name[name].kind}; the absent marker "
+                                 "must be a categorical node.")
+            if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < by_name[name].size:
+                raise ValueError(f"absent={absent!r}: the value must be an int in [0, {by_name[name].size}).")
+            self.absent = (name, int(value))
 
     # sizes -----------------------------------------------------------------------------------
     @property
@@ -172,6 +193,13 @@ class NodeLayout:
         except ValueError:
             raise KeyError(f"No node named {name!r}; nodes are {self.source_names}.") from None
 
+    def presence_nodes(self) -> tuple[tuple[str, ...], int] | None:
+        """The absent marker's tied group (its ``k``-th member marks object ``k``) and the absent
+        value, or ``None`` when the layout declares no ``absent`` marker."""
+        if self.absent is None:
+            return None
+        return next(g for g in self.tied if self.absent[0] in g), self.absent[1]
+
     def canonical_index(self) -> list[int]:
         """For every source, the source index of the first member of its tied group (its own index
         if untied): tied sources share parameters, and parents are ordered by this key."""
@@ -204,18 +232,21 @@ class NodeLayout:
         d = {"state": [n.to_dict() for n in self.state], "action": [n.to_dict() for n in self.action]}
         if self.tied:
             d["tied"] = [list(g) for g in self.tied]
+        if self.absent is not None:
+            d["absent"] = list(self.absent)
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "NodeLayout":
-        return cls([Node(**n) for n in d["state"]], [Node(**n) for n in d["action"]], tied=d.get("tied", ()))
+        return cls([Node(**n) for n in d["state"]], [Node(**n) for n in d["action"]], tied=d.get("tied", ()),
+                   absent=tuple(d["absent"]) if d.get("absent") is not None else None)
 
     def __eq__(self, other: object) -> bool:
         return (isinstance(other, NodeLayout) and self.state == other.state and self.action == other.action
-                and self.tied == other.tied)
+                and self.tied == other.tied and self.absent == other.absent)
 
     def __hash__(self) -> int:
-        return hash((self.state, self.action, self.tied))
+        return hash((self.state, self.action, self.tied, self.absent))
 
     def __repr__(self) -> str:
         def fmt(nodes):

@@ -175,7 +175,12 @@ class NodeWorldModelBase(TensorDictModuleBase):
         a state is easier to learn than the state. Categorical nodes are untouched, and so is
         everything until this is called; call it again as data arrive (the recipe does before every
         fit, ``model.normalize``). Standard deviations below ``min_std`` are raised to it (constant
-        dimensions). A layout without continuous nodes is left as it is. Every world model of the
+        dimensions). The members of a tied group (``NodeLayout(tied=...)``: instances of one node
+        type, which GRADER's model encodes and predicts with one set of weights) share one set of
+        statistics, those of all members' rows pooled, leaving out the rows where the member's
+        object is absent when the layout declares an ``absent`` marker: per-member statistics of an
+        object that is absent from the data (Crash-C's second pedestrian in training) would be a
+        constant's, which scales its values at test by ``1 / min_std``. A layout without continuous nodes is left as it is. Every world model of the
         project has it (GRADER's and the baselines'); how a model applies it: :meth:`normalize_inputs`
         and :meth:`denormalize_params` (GRADER's model adds the residual only to a target that reads
         its own value, which GRADER's graphs always let it).
@@ -201,25 +206,61 @@ class NodeWorldModelBase(TensorDictModuleBase):
                 raise ValueError(f"set_normalization needs at least 2 transitions, got {x.shape[0]}.")
         dev = self.in_scale_obs.device
         observation, action, next_observation = (t.to(dev, torch.float32) for t in (observation, action, next_observation))
+        pooled = self._tied_rows(observation)
         for nodes, x, scale, shift in ((lay.state, observation, self.in_scale_obs, self.in_shift_obs),
                                        (lay.action, action, self.in_scale_act, self.in_shift_act)):
             start = 0
             for nd in nodes:
                 if not nd.is_categorical:
-                    block = x[:, start:start + nd.size]
+                    block = pooled[nd.name](x) if nd.name in pooled and x is observation else x[:, start:start + nd.size]
                     std = block.std(0).clamp_min(min_std)
                     scale[start:start + nd.size] = 1.0 / std
                     shift[start:start + nd.size] = -block.mean(0) / std
                 start += nd.size
         start = 0
+        change = next_observation - observation
         for j, nd in enumerate(lay.state):
             if not nd.is_categorical:
                 d = nd.size
-                std = (next_observation[:, start:start + d] - observation[:, start:start + d]).std(0).clamp_min(min_std)
+                block = pooled[nd.name](change) if nd.name in pooled else change[:, start:start + d]
+                std = block.std(0).clamp_min(min_std)
                 self.out_scale[j, :d] = std
                 self.out_shift[j, d:2 * d] = std.log()
             start += nd.size
         self.normalized.fill_(True)
+
+    def _tied_rows(self, observation: torch.Tensor) -> dict:
+        """For every continuous member of a tied group, a function of a flat ``[B, state_dim]``
+        tensor that returns the group's pooled rows ``[B', d]`` (every member's block, stacked; rows
+        of absent objects left out when the layout declares an ``absent`` marker and at least two
+        rows remain)."""
+        lay = self.layout
+        starts = dict(zip(lay.state_names, lay._offsets(lay.state)))
+        sizes = {nd.name: nd.size for nd in lay.state}
+        kinds = {nd.name: nd.is_categorical for nd in lay.state}
+        presence = lay.presence_nodes()
+        present = None
+        if presence is not None:
+            group, value = presence
+            present = [observation[:, starts[g]:starts[g] + sizes[g]].argmax(-1) != value for g in group]
+        out = {}
+        for group in lay.tied:
+            if kinds[group[0]]:
+                continue
+            d = sizes[group[0]]
+            keep = None
+            if present is not None and len(group) == len(present):
+                keep = torch.cat(present)
+                if int(keep.sum()) < 2:
+                    keep = None
+
+            def rows(x, group=group, d=d, keep=keep):
+                block = torch.cat([x[:, starts[g]:starts[g] + d] for g in group], 0)
+                return block[keep] if keep is not None else block
+
+            for g in group:
+                out[g] = rows
+        return out
 
     def normalize_inputs(self, observation: torch.Tensor, action: torch.Tensor | None = None):
         """``(observation, action)`` with their continuous dims standardised (unchanged before

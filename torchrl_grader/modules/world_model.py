@@ -69,6 +69,26 @@ class CausalWorldModel(NodeWorldModelBase):
             is reduced to its distinct rows before the recursion (when at most 3/4 of the rows are
             distinct) and the predictions are gathered back: planning batches repeat themselves a
             lot. 0 disables. Default 64.
+        instance_pool (str, optional): how an *untied* target that reads objects of the layout's
+            tied groups combines them (composition, e.g. Crash-C's ego braking for either of two
+            pedestrians after training with one). Needs a layout with an ``absent`` marker
+            (:class:`~torchrl_grader.NodeLayout`) and tied groups of equal length (one member per
+            object). Such a target reads a tied group in *every* object if its graph parents
+            include any member of it, and is computed once per object ``k`` with the same weights
+            (pass ``k`` reads object ``k``'s members in the roles of object 0's, its other parents
+            as they are); absent objects are left out and the passes are pooled:
+
+            * ``"largest"``: the present object whose pass predicts the largest change of the
+              target (continuous: squared distance of the predicted mean from the current value,
+              in units of the normalization scale when set), i.e. the object that matters most
+              decides (a car brakes when *any* pedestrian is in its way);
+            * ``"mean"``: the mean of the present objects' prediction parameters.
+
+            Categorical targets take the mean of the logits under both rules. With one present
+            object every rule is that object's pass, so training data with one object fix the
+            model completely (no share of the prediction is left to an object never seen); with
+            none present, object 0's pass. ``None`` (default): no pooling, every instance a
+            separate parent.
 
     Examples:
         >>> import torch
@@ -92,6 +112,7 @@ class CausalWorldModel(NodeWorldModelBase):
         out_keys: Sequence[NestedKey] = ("predicted_observation", "predicted_params"),
         lookup_limit: int = 16384,
         dedup_min: int = 64,
+        instance_pool: str | None = None,
     ):
         super().__init__(layout, in_keys=in_keys, out_keys=out_keys)
         if graph.layout != layout:
@@ -179,6 +200,7 @@ class CausalWorldModel(NodeWorldModelBase):
         if dedup_min < 0:
             raise ValueError(f"dedup_min must be >= 0, got {dedup_min}.")
         self.dedup_min = dedup_min
+        self._setup_instance_pool(instance_pool)
         # Mixed-radix strides that turn a row of categorical source codes into one int64 key
         # (``None`` when the joint value count does not fit, then rows are compared whole).
         sizes = [nd.size for nd in sources]
@@ -200,6 +222,100 @@ class CausalWorldModel(NodeWorldModelBase):
             self.register_buffer(name, w, persistent=False)
 
     # ------------------------------------------------------------------------------------------
+    INSTANCE_POOLS = ("largest", "mean")
+
+    def _setup_instance_pool(self, instance_pool):
+        """Index bookkeeping of ``instance_pool`` (see the class docstring)."""
+        if instance_pool is not None and instance_pool not in self.INSTANCE_POOLS:
+            raise ValueError(f"instance_pool={instance_pool!r} is not one of {self.INSTANCE_POOLS} (or None).")
+        self.instance_pool = instance_pool
+        if instance_pool is None:
+            return
+        layout = self.layout
+        presence = layout.presence_nodes()
+        if presence is None:
+            raise ValueError("instance_pool needs a layout that declares which objects are absent: "
+                             "NodeLayout(..., tied=..., absent=(node, value)).")
+        group, absent_value = presence
+        n = len(group)
+        lengths = sorted({len(g) for g in layout.tied})
+        if lengths != [n]:
+            raise ValueError(f"instance_pool needs tied groups of one length (one member per object); "
+                             f"the layout's have lengths {lengths}.")
+        names = layout.source_names
+        self._groups = [[names.index(x) for x in g] for g in layout.tied]  # [group][object] -> source
+        in_group = {i for g in self._groups for i in g}
+        self._untied_targets = [j for j in range(self._m) if j not in in_group]
+        # Pass k reads object k's members in object 0's places: a permutation of the sources (and
+        # of the continuous sources' columns of ``conts``) that swaps object 0 and object k.
+        perms, cont_perms = [], []
+        for k in range(1, n):
+            perm = list(range(self._s))
+            for g in self._groups:
+                perm[g[0]], perm[g[k]] = g[k], g[0]
+            perms.append(perm)
+            cont_perms.append([int(self._cont_row[perm[i]]) for i in self._src_cont])
+        self.register_buffer("_pool_perm", torch.tensor(perms, dtype=torch.long).reshape(n - 1, self._s),
+                             persistent=False)
+        self.register_buffer("_pool_cont_perm",
+                             torch.tensor(cont_perms, dtype=torch.long).reshape(n - 1, len(self._src_cont)),
+                             persistent=False)
+        presence_src = torch.tensor([names.index(x) for x in group], dtype=torch.long)
+        self.register_buffer("_presence_src", presence_src, persistent=False)
+        # value-table row of "absent" for every object's marker
+        self.register_buffer("_absent_row", self._value_offset[presence_src] + absent_value, persistent=False)
+
+    def _pooled_adjacency(self, adj: torch.Tensor):
+        """The adjacency the recursion reads with ``instance_pool``, and the pooled targets: an
+        untied target that reads any member of a tied group reads that group's object-0 member
+        (in every pass, the member of the pass's object) and no other member."""
+        adj = adj.clone()
+        pooled = []
+        for j in self._untied_targets:
+            reads = [bool(adj[g, j].any()) for g in self._groups]
+            if not any(reads):
+                continue
+            pooled.append(j)
+            for g, r in zip(self._groups, reads):
+                adj[g, j] = False
+                adj[g[0], j] = r
+        return adj, pooled
+
+    def _pool_instances(self, out, observation, raw_observation, rows, conts, structure):
+        """``out`` ``[B, M, O]`` (data units) with the pooled targets' columns replaced by the
+        pooled per-object passes (see ``instance_pool``)."""
+        pl = structure["pooled"]
+        order, own, steps, _, gather = pl["plan"]
+        passes = [out.index_select(1, order)]  # object 0's pass: the ordinary recursion
+        for k in range(self._pool_perm.shape[0]):
+            rows_k = rows.index_select(1, self._pool_perm[k])
+            conts_k = conts.index_select(1, self._pool_cont_perm[k]) if conts is not None else None
+            res = self._recurse(observation, rows_k, conts_k, order, own, steps, gather).transpose(0, 1)  # [B, P, O]
+            if self.is_normalized:
+                full = out.new_zeros(out.shape[0], self._m, self._o).index_copy(1, order, res)
+                res = self.denormalize_params(full, raw_observation,
+                                              self.graph.adjacency.diagonal().to(out.device)).index_select(1, order)
+            passes.append(res)
+        stack = torch.stack(passes)  # [n, B, P, O]
+        present = rows.index_select(1, self._presence_src).T != self._absent_row[:, None]  # [n, B]
+        # with no object present, object 0's pass (what the layout's absent values give)
+        present = present.clone()
+        present[0] |= ~present.any(0)
+        w = present.to(stack.dtype)
+        mean = (stack * w[:, :, None, None]).sum(0) / w.sum(0)[:, None, None]
+        if self.instance_pool == "mean":
+            pooled = mean
+        else:
+            current = nn.functional.pad(raw_observation, (0, 1))[:, pl["current"]]  # [B, P, O]
+            change = (stack - current) * pl["mean_valid"].to(stack.dtype)
+            if self.is_normalized:
+                change = change / self.out_scale.index_select(0, order)
+            score = change.pow(2).sum(-1).masked_fill(~present[:, :, None], float("-inf"))  # [n, B, P]
+            pick = score.argmax(0)  # [B, P]
+            chosen = stack.gather(0, pick[None, :, :, None].expand(1, -1, -1, self._o)).squeeze(0)
+            pooled = torch.where(pl["categorical"][None, :, None], mean, chosen)
+        return out.index_copy(1, order, pooled)
+
     def _structure(self):
         """Plans derived from the current graph, cached per graph version.
 
@@ -217,6 +333,9 @@ class CausalWorldModel(NodeWorldModelBase):
             return self._structure_cache[1]
         self._weights_cache.clear()
         adj = self.graph.adjacency
+        pooled = []
+        if self.instance_pool is not None:
+            adj, pooled = self._pooled_adjacency(adj)
         m = self._m
         diag = torch.arange(m)
         own = adj[diag, diag].clone()
@@ -256,6 +375,17 @@ class CausalWorldModel(NodeWorldModelBase):
             rest_order = out["rest"][0].tolist()
             out["prefix"] = prefix = {j: prefix[j] for j in rest_order if j in prefix}
             out["prefix_pos"] = torch.tensor([rest_order.index(j) for j in prefix], dtype=torch.long, device=device)
+        out["pooled"] = None
+        if pooled:
+            plan = self._plan(pooled, own, others, device)
+            order = plan[0]
+            d = torch.tensor([self.layout.state[j].size for j in order.tolist()], device=device)
+            cols = torch.arange(self._o, device=device)
+            valid = cols[None, :] < d[:, None]  # [P, O]: mean columns of continuous targets
+            current = torch.where(valid, self._obs_start[0, order][:, None] + cols[None, :],
+                                  torch.full_like(valid, self.layout.state_dim, dtype=torch.long))
+            out["pooled"] = {"plan": plan, "order": order, "categorical": self._src_is_cat[order],
+                             "mean_valid": valid, "current": current}
         self._structure_cache = (key, out)
         return out
 
@@ -408,6 +538,8 @@ class CausalWorldModel(NodeWorldModelBase):
         if self.is_normalized:
             # residual only for targets that read their own value
             out = self.denormalize_params(out, raw_observation, self.graph.adjacency.diagonal().to(out.device))
+        if structure["pooled"] is not None:
+            out = self._pool_instances(out, observation, raw_observation, rows, conts, structure)
         return out.reshape(*batch_shape, self._m, self._o)
 
     def predict(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -419,7 +551,7 @@ class CausalWorldModel(NodeWorldModelBase):
         reduced, and the one-hot output is one ``scatter``. Equal to
         ``params_to_observation(forward_params(...))``, which is used otherwise.
         """
-        if torch.is_grad_enabled() or self._src_cont:
+        if torch.is_grad_enabled() or self._src_cont or self._structure()["pooled"] is not None:
             return super().predict(observation, action)
         batch_shape = observation.shape[:-1]
         observation = observation.reshape(-1, observation.shape[-1])
@@ -439,7 +571,7 @@ class CausalWorldModel(NodeWorldModelBase):
         inverse index that gathers the results back), or the batch unchanged (inverse ``None``)."""
         b = rows.shape[0]
         if not (self.dedup_min and b >= self.dedup_min and conts is None and not torch.is_grad_enabled()
-                and structure["rest"] is not None):
+                and structure["rest"] is not None and structure["pooled"] is None):
             return rows, observation, None
         # Identical inputs give identical predictions: planning batches repeat themselves a lot
         # (every candidate starts from the same state; many action sequences meet again), so
