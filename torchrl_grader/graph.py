@@ -93,6 +93,10 @@ class NodeLayout:
         (2, 1, 6, 6)
         >>> layout.source_names
         ['a', 'b', 'act']
+        >>> two = NodeLayout([Node("d0", 1, "continuous"), Node("d1", 1, "continuous"), Node("p0", 2), Node("p1", 2)],
+        ...                  [Node("act", 2)], tied=[("d0", "d1"), ("p0", "p1")], absent=("p0", 1))
+        >>> two.presence_nodes()  # object k is absent where p{k} == 1
+        (('p0', 'p1'), 1)
     """
 
     def __init__(self, state: Sequence[Node], action: Sequence[Node], *, tied: Sequence[Sequence[str]] = (),

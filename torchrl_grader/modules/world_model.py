@@ -100,6 +100,19 @@ class CausalWorldModel(NodeWorldModelBase):
         ...                  "action": torch.eye(4)[2].expand(8, 4)}, [8])
         >>> model(td)["predicted_observation"].shape
         torch.Size([8, 6])
+
+        One object in the data, two at test (``instance_pool``): ``x`` reads ``d0`` in the graph,
+        and the pooled model reads both objects alike, leaving absent ones out.
+
+        >>> two = NodeLayout([Node("x", 1, "continuous"), Node("d0", 1, "continuous"), Node("d1", 1, "continuous"),
+        ...                   Node("p0", 2), Node("p1", 2)], [Node("u", 1, "continuous")],
+        ...                  tied=[("d0", "d1"), ("p0", "p1")], absent=("p0", 1))
+        >>> g = CausalGraph.from_edges(two, [("x", "x"), ("d0", "x"), ("d0", "d0"), ("d1", "d1"), ("p0", "p0"), ("p1", "p1")])
+        >>> pooled = CausalWorldModel(two, g, hidden_size=8, instance_pool="largest")
+        >>> obs = torch.tensor([[0.0, 1.0, 2.0, 1, 0, 1, 0], [0.0, 2.0, 1.0, 1, 0, 1, 0]])  # objects swapped
+        >>> out = pooled.forward_params(obs, torch.zeros(2, 1))
+        >>> bool(torch.allclose(out[0, 0], out[1, 0]))
+        True
     """
 
     def __init__(
