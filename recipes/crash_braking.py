@@ -12,7 +12,9 @@ plus Gaussian noise of std 0.3, otherwise uniform random actions; no planner, so
 compares the model's one-step prediction of the ego's speed change with the env's, grouped by
 which pedestrians the ego sees before the step (:meth:`CrashEnv.seen_pedestrians`). A model that
 never saw a second pedestrian vary shows here whether it brakes for it (Crash-C's composition
-question, README "Crash"). ``--json PATH`` writes the table.
+question, README "Crash"). ``--json PATH`` writes the table. ``--instance-pool`` and
+``--renormalize`` rebuild the model as ``recipes/retest.py`` does (the same weights pooled over
+the pedestrians; the normalization recomputed from the kept checkpoint's buffer).
 """
 from __future__ import annotations
 
@@ -88,6 +90,8 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--setting", choices=("I", "S", "C"), default=None, help="default: the run's")
     p.add_argument("--seed", type=int, default=9, help="episode seed (default 9)")
     p.add_argument("--json", type=pathlib.Path, default=None)
+    p.add_argument("--instance-pool", default=None, choices=("largest", "mean"))
+    p.add_argument("--renormalize", action="store_true")
     args = p.parse_args(argv)
     if args.episodes < 1:
         p.error("--episodes must be >= 1")
@@ -98,12 +102,27 @@ def main(argv=None) -> list[dict]:
 
     setting = args.setting or cfg.env.setting
     env = CrashEnv(setting=setting, split=args.split, scene=cfg.env.scene, ped_steering=cfg.env.ped_steering)
+    if args.instance_pool is not None:
+        cfg.model.instance_pool = args.instance_pool
+    if args.renormalize and not (args.run_dir / "checkpoint.pt").exists():
+        p.error(f"{args.run_dir / 'checkpoint.pt'} not found: --renormalize needs a run with checkpoint.keep=true")
     world_model, graph, episodes = _recipe().load_model(args.run_dir, cfg, env.node_layout)
+    if args.renormalize:
+        import sys
+
+        sys.path.insert(0, str(ROOT))
+        from refit import load_buffer
+
+        buffer, _ = load_buffer(args.run_dir / "checkpoint.pt", cfg)
+        data = buffer[:len(buffer)]
+        world_model.set_normalization(data["observation"], data["action"], data["next", "observation"])
     world_model.eval()
     lay = env.node_layout
     parents = graph.parents("ego_vel")
     print(f"{args.run_dir.name}: model.pt after {episodes} training episodes; Crash-{setting} {args.split} split, "
-          f"{args.episodes} episodes (seed {args.seed})\n  ego_vel reads: {', '.join(parents)}")
+          f"{args.episodes} episodes (seed {args.seed})"
+          f"{', instance_pool ' + args.instance_pool if args.instance_pool else ''}"
+          f"{', renormalized' if args.renormalize else ''}\n  ego_vel reads: {', '.join(parents)}")
     rows = braking_table(world_model, lay, *play(env, args.episodes, args.seed))
     print(f"  {'ego sees':16s} {'n':>6s} {'true dv':>9s} {'predicted':>9s} {'RMSE':>7s}")
     for r in rows:

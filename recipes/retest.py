@@ -9,7 +9,12 @@ final tests start) and the run's planner, and prints the success rate over ``--e
 greedy episodes. Unlike the run's final test, which continues the test env after the periodic
 tests, every run given here is tested on the same episodes, so two runs' models (e.g. two
 variants of one seed) are compared on identical start states. ``--reward`` overrides the
-planner's imagined reward (``planner.reward``).
+planner's imagined reward (``planner.reward``), ``--instance-pool`` the world model's
+``model.instance_pool`` (the same weights, pooled over objects: ``CausalWorldModel``), and
+``--renormalize`` recomputes the model's normalization statistics with the current code
+(``set_normalization``) from the replay buffer of the run's kept checkpoint (``checkpoint.pt``,
+``checkpoint.keep=true``; its last save, up to ``checkpoint.every_batches`` episodes before the end),
+e.g. to apply the tied-statistics fix of 2026-12-20 to a model trained before it.
 """
 from __future__ import annotations
 
@@ -28,10 +33,12 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from model_errors import _recipe  # noqa: E402  (loads recipes/grader.py as a module)
 
 
-def load_run(run_dir, *, seed: int | None = None, reward: str | None = None):
+def load_run(run_dir, *, seed: int | None = None, reward: str | None = None, instance_pool: str | None = None,
+             renormalize: bool = False):
     """A finished run's pieces, rebuilt as its final test used them: ``(cfg, test_env, model,
     model_env, planner, layout, seed)``; ``seed`` (default: the run's seed + 10000) seeds the test
-    env and torch, ``reward`` overrides ``planner.reward``."""
+    env and torch, ``reward`` overrides ``planner.reward``, ``instance_pool`` ``model.instance_pool``,
+    ``renormalize`` recomputes the normalization from the checkpoint's buffer (module docstring)."""
     run_dir = pathlib.Path(run_dir)
     for name in ("config.yaml", "model.pt"):
         if not (run_dir / name).exists():
@@ -42,6 +49,10 @@ def load_run(run_dir, *, seed: int | None = None, reward: str | None = None):
     cfg = OmegaConf.load(run_dir / "config.yaml")
     if reward is not None:
         cfg.planner.reward = reward
+    if instance_pool is not None:
+        cfg.model.instance_pool = instance_pool
+    if renormalize and not (run_dir / "checkpoint.pt").exists():
+        raise FileNotFoundError(f"{run_dir / 'checkpoint.pt'} not found: --renormalize needs a run with checkpoint.keep=true.")
     seed = cfg.seed + 10_000 if seed is None else seed
     rec.seed_everything(seed)
     saved = torch.load(run_dir / "model.pt", weights_only=False)
@@ -53,14 +64,22 @@ def load_run(run_dir, *, seed: int | None = None, reward: str | None = None):
     env = rec.make_env(cfg, "test", graph, seed)
     model = rec.build_world_model(cfg, layout, graph)
     model.load_state_dict(saved["world_model"])
+    if renormalize:
+        from refit import load_buffer
+
+        buffer, _ = load_buffer(run_dir / "checkpoint.pt", cfg)
+        data = buffer[:len(buffer)]
+        model.set_normalization(data["observation"], data["action"], data["next", "observation"])
     model_env = CausalModelEnv(model, action_spec=env.action_spec, goal_nodes=goal_nodes,
                                reward_type=cfg.planner.reward)
     return cfg, env, model, model_env, rec.build_planner(cfg, model_env), layout, seed
 
 
-def retest(run_dir, episodes: int, *, seed: int | None = None, reward: str | None = None) -> dict:
+def retest(run_dir, episodes: int, *, seed: int | None = None, reward: str | None = None,
+           instance_pool: str | None = None, renormalize: bool = False) -> dict:
     """Success of ``run_dir``'s final model over ``episodes`` test episodes (see the module docstring)."""
-    cfg, env, _, _, planner, _, seed = load_run(run_dir, seed=seed, reward=reward)
+    cfg, env, _, _, planner, _, seed = load_run(run_dir, seed=seed, reward=reward, instance_pool=instance_pool,
+                                                renormalize=renormalize)
     out = evaluate_success(env, planner, episodes, max_steps=cfg.env.max_steps)
     env.close()
     return {"run": str(run_dir), "reward": cfg.planner.reward, "episodes": episodes, "seed": seed, **out}
@@ -72,11 +91,16 @@ def main():
     p.add_argument("--episodes", type=int, default=30)
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--reward", default=None, choices=REWARD_TYPES)
+    p.add_argument("--instance-pool", default=None, choices=("largest", "mean"))
+    p.add_argument("--renormalize", action="store_true")
     args = p.parse_args()
     for run in args.runs:
-        r = retest(run, args.episodes, seed=args.seed, reward=args.reward)
+        r = retest(run, args.episodes, seed=args.seed, reward=args.reward, instance_pool=args.instance_pool,
+                   renormalize=args.renormalize)
+        extra = "".join([f", instance_pool {args.instance_pool}" if args.instance_pool else "",
+                         ", renormalized" if args.renormalize else ""])
         print(f"{r['run']}: success {r['success_rate']:.3f} over {r['episodes']} test episodes "
-              f"(seed {r['seed']}, planner reward {r['reward']})", flush=True)
+              f"(seed {r['seed']}, planner reward {r['reward']}{extra})", flush=True)
 
 
 if __name__ == "__main__":

@@ -216,6 +216,10 @@ def test_event_replay_adds_the_goal_events_to_the_fitting_batches_and_retest(tmp
     assert a["episodes"] == 3 and a["seed"] == 10_000 and 0.0 <= a["success_rate"] <= 1.0
     with pytest.raises(ValueError, match="reward"):
         retest.retest(tmp_path, 2, reward="nope")
+    with pytest.raises(FileNotFoundError, match="checkpoint.keep=true"):  # this run kept no checkpoint
+        retest.retest(tmp_path, 2, renormalize=True)
+    with pytest.raises(ValueError, match="absent"):  # Chemistry's layout declares no absent objects
+        retest.retest(tmp_path, 2, instance_pool="largest")
 
     # recipes/plan_trace.py: the same episodes step by step (lengths and successes as retest's)
     plan_trace = _load("plan_trace")
