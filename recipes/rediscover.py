@@ -33,7 +33,7 @@ from torchrl_grader.trainers import CausalDiscoveryHook
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from model_errors import _recipe  # noqa: E402
-from refit import load_buffer  # noqa: E402
+from refit import load_buffer, run_files  # noqa: E402
 
 # ``discovery`` config keys -> CausalDiscoveryHook arguments (``every_episodes`` does not matter here)
 HOOK_KEYS = ("window", "eta", "test", "min_samples", "screening", "min_informative", "conditioning",
@@ -69,14 +69,7 @@ def parse_variant(text: str) -> dict:
 def rediscover(run_dir, variants=(), *, checkpoint=None, nodes=None) -> list[dict]:
     """One discovery per setting (the run's, then each of ``variants``, dicts of discovery keys) on
     the checkpoint's buffer; returns one dict per setting (see the module docstring)."""
-    run_dir = pathlib.Path(run_dir)
-    cfg_path = run_dir / "config.yaml"
-    if not cfg_path.exists():
-        raise FileNotFoundError(f"{cfg_path} not found: rediscover needs the folder of a recipes/grader.py run.")
-    ckpt = pathlib.Path(checkpoint) if checkpoint is not None else run_dir / "checkpoint.pt"
-    if not ckpt.exists():
-        raise FileNotFoundError(f"{ckpt} not found: the run's checkpoint is deleted when it ends unless "
-                                "checkpoint.keep=true; pass a copy with --checkpoint.")
+    cfg_path, ckpt = run_files(run_dir, checkpoint, "rediscover")
     cfg = OmegaConf.load(cfg_path)
     rec = _recipe()
     buffer, _ = load_buffer(ckpt, cfg)

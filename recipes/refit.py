@@ -83,6 +83,20 @@ def refit_graph(base: "str | CausalGraph", discovered: torch.Tensor | None, true
     return CausalGraph(layout, adj)
 
 
+def run_files(run_dir, checkpoint=None, tool: str = "refit") -> tuple[pathlib.Path, pathlib.Path]:
+    """``(config.yaml, checkpoint)`` paths of a ``recipes/grader.py`` run folder, or a
+    ``FileNotFoundError`` that says what is missing (``tool`` names the caller)."""
+    run_dir = pathlib.Path(run_dir)
+    cfg_path = run_dir / "config.yaml"
+    if not cfg_path.exists():
+        raise FileNotFoundError(f"{cfg_path} not found: {tool} needs the folder of a recipes/grader.py run.")
+    ckpt = pathlib.Path(checkpoint) if checkpoint is not None else run_dir / "checkpoint.pt"
+    if not ckpt.exists():
+        raise FileNotFoundError(f"{ckpt} not found: the run's checkpoint is deleted when it ends unless "
+                                "checkpoint.keep=true; pass a copy with --checkpoint.")
+    return cfg_path, ckpt
+
+
 def load_buffer(path: pathlib.Path, cfg) -> tuple[TensorDictReplayBuffer, torch.Tensor | None]:
     """The replay buffer and the discovery hook's adjacency (``None`` without discovery) of a checkpoint."""
     state = RunCheckpoint(path).load()
@@ -98,13 +112,7 @@ def refit(run_dir, *, graph: str = "discovered", true_columns=(), discovered_col
     run_dir = pathlib.Path(run_dir)
     if steps < 1 or episodes < 1:
         raise ValueError(f"steps and episodes must be >= 1, got {steps} and {episodes}.")
-    cfg_path = run_dir / "config.yaml"
-    if not cfg_path.exists():
-        raise FileNotFoundError(f"{cfg_path} not found: refit needs the folder of a recipes/grader.py run.")
-    ckpt = pathlib.Path(checkpoint) if checkpoint is not None else run_dir / "checkpoint.pt"
-    if not ckpt.exists():
-        raise FileNotFoundError(f"{ckpt} not found: the run's checkpoint is deleted when it ends unless "
-                                "checkpoint.keep=true; pass a copy with --checkpoint.")
+    cfg_path, ckpt = run_files(run_dir, checkpoint, "refit")
     rec = _recipe()
     cfg = OmegaConf.load(cfg_path)
     if cfg.model.kind != "gru":
