@@ -18,6 +18,7 @@ model:
   normalize: true
   event_replay: 16
   hard_replay: 0
+  instance_pool: null
   hard_per_node: 16
 planner:
   kind: random_shooting
@@ -46,6 +47,8 @@ discovery:
   rare_slack: 2.0
   rare_test: regression
   min_effect: 0.0
+  tied_sources: false
+  oracle_columns: []
   offline_episodes: 100
 collector:
   init_random_frames: 50
@@ -69,5 +72,5 @@ checkpoint:
   min_free_mb: 200
   keep: true
 resume: false
-run_dir: runs/crash_er/C_st20_s0
+run_dir: runs/crash_er/C_st20_fix_s0
 method: grader
