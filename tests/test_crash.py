@@ -313,6 +313,22 @@ def test_exploration_script_rates():
     assert success_rate(env, 100, "random_no_car1", seed=3) == 0.0
 
 
+def test_exploration_script_noise_kinds():
+    """``--noise``: held actions repeat for K steps, colored sequences stay in [-1, 1] and are
+    smoother than white noise; an unknown kind is an error naming it."""
+    from crash_exploration import random_actions
+    rng = np.random.default_rng(0)
+    held = random_actions(rng, 30, "hold:4")
+    assert held.shape == (30, 8) and np.array_equal(held[4], held[7]) and not np.array_equal(held[3], held[4])
+    white = random_actions(rng, 30, "white")
+    red = random_actions(rng, 30, "colored:2")
+    assert red.shape == (30, 8) and np.abs(red).max() <= 1.0 and np.abs(white).max() <= 1.0
+    lag1 = [np.mean([np.corrcoef(x[:-1, d], x[1:, d])[0, 1] for d in range(8)]) for x in (white, red)]
+    assert lag1[1] > 0.5 > lag1[0], lag1
+    with pytest.raises(ValueError, match="pink"):
+        random_actions(rng, 30, "pink")
+
+
 def test_exact_model_random_shooting_finishes_the_experts_crash():
     """``benchmarks/crash_planning_ceiling.py``'s planner, handed over 10 steps before the scripted
     expert's crash, creates the crash itself (8 of 8 episodes were measured at 200 x 10)."""
