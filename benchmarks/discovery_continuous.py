@@ -19,7 +19,12 @@ and FCIT's graph is tied the same way before its SHD is taken.
 
 Both run on ``--threads`` threads (default 1: FCIT is sequential, so both get one core; on a shared
 machine more threads also make torch's timings erratic). Each data set gets one untimed warm-up
-call of ``discover``, then one timed call; FCIT is timed once.
+call of ``discover``, then ``--repeats`` timed calls (default 3), the first half before FCIT's run
+and the rest after it, so that both ends of FCIT's minutes-long run are sampled; ours is their
+median (their range is printed), FCIT is timed once. On this project's shared 2-core machine one
+call of ours on the same data took from 3.6 to 6.0 s at different times of one day (2026-12-21),
+while FCIT's 6-7 minutes average such swings out: a single timing of ours made the ratio swing
+between ~60x and ~100x.
 
     python benchmarks/discovery_continuous.py --transitions 2000 --seeds 3
     python benchmarks/discovery_continuous.py --env crash --transitions 2000 --seeds 2
@@ -152,7 +157,11 @@ def main():
     p.add_argument("--min-effect", type=float, default=0.0,
                    help="ours with discover(min_effect=TAU): regression-tested edges also need that effect size")
     p.add_argument("--no-fcit", action="store_true", help="ours only (SHD and time; no FCIT run)")
+    p.add_argument("--repeats", type=int, default=3,
+                   help="timed calls of ours per data set (median; the first half before FCIT, the rest after)")
     args = p.parse_args()
+    if args.repeats < 1:
+        p.error("--repeats must be >= 1")
     if not args.no_fcit:
         _import_fcit()
     torch.set_num_threads(args.threads)
@@ -177,19 +186,31 @@ def main():
           f"min_informative={args.min_informative}, min_effect={args.min_effect:g}, "
           f"{len(runs)} data sets")
     print(f"{'set':>3s} {'true':>5s} {'ours s':>8s} {'fcit s':>8s} {'ratio':>7s} {'SHD ours':>9s} {'SHD fcit':>9s} {'fcit NaN':>8s}"
-          + (f" {'SHD 1st':>8s}" if args.refine else ""))
+          + (f" {'SHD 1st':>8s}" if args.refine else "") + f" {'ours range s':>13s}")
     totals = np.zeros(4)
     for k, (data, lay, true) in enumerate(runs, start=0 if args.data else args.seed_offset):
         kw = dict(eta=args.eta, conditioning=args.conditioning, refine=args.refine, min_informative=args.min_informative,
                   min_effect=args.min_effect)
         discover(data, lay, **kw)  # warm-up
-        t = time.perf_counter()
-        ours = discover(data, lay, **kw)
-        t_ours = time.perf_counter() - t
+        times = []
+
+        def timed():
+            t = time.perf_counter()
+            graph = discover(data, lay, **kw)
+            times.append(time.perf_counter() - t)
+            return graph
+
+        for _ in range((args.repeats + 1) // 2):
+            ours = timed()
         if args.no_fcit:
             theirs, t_fcit, nans = None, float("nan"), 0
         else:
             theirs, t_fcit, nans = fcit_graph(data, lay, args.eta, conditioning=args.conditioning)
+        for _ in range(args.repeats // 2):
+            again = timed()
+            if not torch.equal(again.adjacency, ours.adjacency):
+                raise RuntimeError("discover gave a different graph on the same data: not deterministic")
+        t_ours = float(np.median(times))
         s_ours = ours.metrics(true)["shd"]
         s_fcit = theirs.metrics(true)["shd"] if theirs is not None else -1
         totals += (t_ours, t_fcit, s_ours, s_fcit)
@@ -197,11 +218,11 @@ def main():
                  if args.refine else "")
         fcit_cols = (f"{'-':>8s} {'-':>7s} {s_ours:9d} {'-':>9s} {'-':>8s}" if args.no_fcit else
                      f"{t_fcit:8.2f} {t_fcit / t_ours:6.0f}x {s_ours:9d} {s_fcit:9d} {nans:8d}")
-        print(f"{k:3d} {true.num_edges:5d} {t_ours:8.3f} " + fcit_cols + first)
+        print(f"{k:3d} {true.num_edges:5d} {t_ours:8.3f} " + fcit_cols + first + f" {min(times):6.2f}-{max(times):<6.2f}")
     if args.no_fcit:
         print(f"total: ours {totals[0]:.2f} s; mean SHD ours {totals[2] / len(runs):.2f} (no FCIT run)")
     else:
-        print(f"total: ours {totals[0]:.2f} s, fcit {totals[1]:.1f} s, speed ratio {totals[1] / totals[0]:.0f}x; "
+        print(f"total: ours {totals[0]:.2f} s (sum of the medians), fcit {totals[1]:.1f} s, speed ratio {totals[1] / totals[0]:.0f}x; "
               f"mean SHD ours {totals[2] / len(runs):.2f}, fcit {totals[3] / len(runs):.2f}")
 
 
