@@ -8,8 +8,17 @@ random actions in ``[-1, 1]^8`` end in the goal; the same with Car 1 moved out o
 when every crash needs Car 1's cover, the causal story of the task); and the scripted
 ``expert_action()``'s success (the scene stays solvable). Episode ``k`` resets with seed ``k``.
 
+``--noise`` replaces the uniform i.i.d. random actions by temporally correlated ones (does
+exploration that keeps a command for a while reach the crash more often?): ``hold:K`` draws a
+uniform action every ``K`` steps and keeps it; ``colored:BETA`` draws each episode's sequence from
+a power-law spectrum ``1 / f^BETA`` (1: pink, 2: red), standardised to the uniform law's standard
+deviation and clipped to ``[-1, 1]``. On the parked scene at 20 degrees long correlations crash
+less often than white noise and 3-step holds gain on the training splits only (README,
+"Pedestrian steering").
+
     python benchmarks/crash_exploration.py
     python benchmarks/crash_exploration.py --steering 60 30 20 15 --episodes 1000
+    python benchmarks/crash_exploration.py --steering 20 --episodes 1000 --expert-episodes 0 --noise white hold:3 hold:10 colored:1 colored:2
 """
 from __future__ import annotations
 
