@@ -411,15 +411,23 @@ def _loo_restricted(a: torch.Tensor, ridge: float):
     Returns ``(L, Q, h, lam)``: the Cholesky factor (float64) of ``A^T A + lam I`` with
     ``lam = ridge * (n - 1)``, ``Q = A L^-T`` ``[n, fa]`` (dtype of ``a``) and the leverages
     ``h_i = |Q_i|^2`` (float64).
+
+    The Gram matrix is formed in the dtype of ``a`` and factored in it too (then widened): with
+    a float32 design the Gram matrix already carries float32 rounding, and a float32 Cholesky
+    factorisation adds a backward error of the same order. Measured against a float64
+    factorisation of the same Gram matrix on a Crash data set (``regression_pvalues(...,
+    conditioning="all")``, 2000 transitions, 252 pairs): z-statistics within 0.002, no decision at
+    ``eta = 0.01`` changed; the factorisation of the ~1,100-column first-level designs took 0.6x
+    the time.
     """
     n, fa = a.shape
     lam = ridge * (n - 1)
-    gram = _gram(a).to(torch.float64)
+    gram = _gram(a)
     gram.diagonal().add_(lam)
     chol = _cholesky(gram)
-    q = torch.linalg.solve_triangular(chol.mT.to(a.dtype), a, upper=True, left=False)
+    q = torch.linalg.solve_triangular(chol.mT, a, upper=True, left=False)
     h = torch.linalg.vector_norm(q, dim=1).to(torch.float64).square_()
-    return chol, q, h, lam
+    return chol.to(torch.float64), q, h, lam
 
 
 def _gram(a: torch.Tensor, block: int = 192) -> torch.Tensor:
@@ -463,28 +471,36 @@ def _loo_pvalues(restricted, b, y, return_s: bool = False) -> torch.Tensor:
     fb = b.shape[-1]
     fa = q.shape[1]
     f64 = torch.float64
-    if b.shape[0] == 1 and p > 1:
+    shared = b.shape[0] == 1 and p > 1
+    if shared:
         # One source's columns shared by every pair: project them once, then broadcast.
         flat = torch.cat([b[0], y.permute(1, 0, 2).reshape(n, p * dy)], -1)
-        proj = q.T @ flat  # [fa, fb + p dy]
-        resid = torch.addmm(flat, q, proj, alpha=-1.0).to(f64)
-        c = resid[:, :fb][None]  # [1, n, fb]
-        e = resid[:, fb:].reshape(n, p, dy).permute(1, 0, 2)  # [p, n, dy]
-        coef = torch.linalg.solve_triangular(chol.mT, proj.to(f64), upper=True)
-        gamma = coef[:, :fb][None]
-        beta_r = coef[:, fb:].reshape(fa, p, dy).permute(1, 0, 2)
     else:
         # Both the source's columns and the target, for all pairs: one wide product with Q each way.
         flat = torch.cat([b.expand(p, -1, -1), y], -1).permute(1, 0, 2).reshape(n, p * (fb + dy))
-        proj = q.T @ flat  # [fa, p (fb + dy)] = L^-1 A^T [B, y]
-        resid = torch.addmm(flat, q, proj, alpha=-1.0).to(f64).reshape(n, p, fb + dy).permute(1, 0, 2)
+    # ``flat^T Q`` rather than ``Q^T flat``: MKL's float GEMM with the tall ``Q`` as the second,
+    # untransposed operand took 0.6x the time at Crash's sizes (2000 x 1077 by 62 columns, one thread).
+    proj = (flat.T @ q).T  # [fa, cols] = L^-1 A^T flat, a transposed view
+    resid = torch.addmm(flat, q, proj, alpha=-1.0).to(f64)  # the part of flat the restricted model leaves
+    coef = torch.linalg.solve_triangular(chol.mT, proj.to(f64), upper=True)  # restricted coefficients of flat
+    eye = lam * torch.eye(fb, dtype=f64)
+    if shared:
+        # Every Gram product the Schur complement needs, from one product each: [C, E]^T [C, E] and
+        # [Gamma, beta_R]^T [Gamma, beta_R] hold C^T C, C^T e_k, Gamma^T Gamma and Gamma^T beta_k.
+        rr, cc = resid.T @ resid, coef.T @ coef
+        c = resid[:, :fb][None]  # [1, n, fb]
+        e = resid[:, fb:].reshape(n, p, dy).permute(1, 0, 2)  # [p, n, dy]
+        schur = (rr[:fb, :fb] + lam * cc[:fb, :fb] + eye)[None]
+        # C^T y = C^T e + lam Gamma^T beta_R (C^T A = lam Gamma^T), without the cancellation of B^T y - ...
+        cty = (rr[:fb, fb:] + lam * cc[:fb, fb:]).reshape(fb, p, dy).permute(1, 0, 2)
+    else:
+        resid = resid.reshape(n, p, fb + dy).permute(1, 0, 2)  # [p, n, fb + dy]
+        coef = coef.reshape(fa, p, fb + dy).permute(1, 0, 2)
+        rr, cc = resid.transpose(1, 2) @ resid, coef.transpose(1, 2) @ coef  # [p, fb + dy, fb + dy]
         c, e = resid[..., :fb], resid[..., fb:]  # the part of B, resp. y, the restricted model leaves
-        coef = torch.linalg.solve_triangular(chol.mT, proj.to(f64), upper=True).reshape(fa, p, fb + dy).permute(1, 0, 2)
-        gamma, beta_r = coef[..., :fb], coef[..., fb:]
+        schur = rr[:, :fb, :fb] + lam * cc[:, :fb, :fb] + eye
+        cty = rr[:, :fb, fb:] + lam * cc[:, :fb, fb:]
     ct = c.transpose(1, 2)
-    schur = ct @ c + lam * (torch.eye(fb, dtype=f64) + gamma.transpose(1, 2) @ gamma)
-    # C^T y = C^T e + lam Gamma^T beta_R (C^T A = lam Gamma^T), without the cancellation of B^T y - ...
-    cty = ct @ e + lam * gamma.transpose(1, 2) @ beta_r
     chol_s = _cholesky(schur)
     g = c @ torch.cholesky_solve(cty, chol_s)  # [p, n, dy]: full minus restricted full-data fit
     w = torch.linalg.solve_triangular(chol_s, ct, upper=False)  # L_S^-1 C^T
