@@ -43,9 +43,9 @@ def test_calibrated_false_positive_rate_and_power():
     null, alt = torch.cat(null), torch.cat(alt)
     assert null.numel() == 40 * 56
     fpr = (null < ETA).double().mean().item()
-    assert 0.005 <= fpr <= 0.02, fpr  # measured 0.0098 (n = 400)
+    assert 0.005 <= fpr <= 0.02, fpr  # measured 0.0125 (28 of 2240, n = 400, leave-one-out; 2026-12-22)
     # Under independence the p-values are not piled up at 1 (the naive held-out error test would be).
-    assert 0.02 <= (null < 0.05).double().mean().item() <= 0.10  # measured 0.076
+    assert 0.02 <= (null < 0.05).double().mean().item() <= 0.10  # measured 0.075
     assert (alt < ETA).double().mean().item() >= 0.85
 
 
@@ -53,7 +53,8 @@ def test_calibrated_false_positive_rate_and_power():
 @pytest.mark.parametrize("n,reps", [(1000, 20), (2000, 10)])
 def test_calibration_holds_at_larger_samples(n, reps):
     """The restricted model's size grows with n (n / 16 frequencies): the false-positive rate stays
-    in the window at the sizes a discovery window holds (measured 0.63 % and 0.71 %)."""
+    in the window at the sizes a discovery window holds (measured with leave-one-out on 2026-12-22:
+    0.80 % and 0.89 %, power 99.1 % and 100 %)."""
     layout, graph = _self_and_action_graph(8)
     null, alt = [], []
     for rep in range(reps):
