@@ -294,7 +294,8 @@ def regression_pvalues(
 
     # Pairs with the same conditioning set share the restricted design (one Gram matrix and
     # Cholesky factor, per fold or for leave-one-out); only the source's extra columns are per pair.
-    # Designs are float32 (their products are the bulk of the work), the solves float64.
+    # Designs, their Gram matrices and the restricted Cholesky factors are float32 (their products are
+    # the bulk of the work); the coefficient solves and the statistic are float64.
     f32 = torch.float32
     sources32 = [src.to(f32) for src in sources]
     nxt32 = [t.to(f32) for t in nxt]
