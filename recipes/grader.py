@@ -65,7 +65,7 @@ from torchrl_grader.modules.baselines import (
     SoftMaskWorldModel,
 )
 from torchrl_grader.record import MultiLogger
-from torchrl_grader.trainers import EvaluationHook, EventReplayHook, FiniteLossGuard, HardExampleReplayHook, RunCheckpoint, evaluate_success
+from torchrl_grader.trainers import EvaluationHook, EventReplayHook, FiniteLossGuard, HardExampleReplayHook, RandomUntilEventsHook, RunCheckpoint, evaluate_success
 from torchrl_grader.trainers.checkpoint import TrainerCheckpointer
 
 log = logging.getLogger("grader")
@@ -161,6 +161,9 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError(f"planner.kind={cfg.planner.kind!r} is not one of {PLANNERS}.")
     if cfg.planner.reward not in REWARD_TYPES:
         raise ValueError(f"planner.reward={cfg.planner.reward!r} is not one of {REWARD_TYPES}.")
+    until = cfg.planner.get("random_until_events", 0)
+    if isinstance(until, bool) or not isinstance(until, int) or until < 0:
+        raise ValueError(f"planner.random_until_events must be an int >= 0 (0: off), got {until!r}.")
     if cfg.planner.explore not in EXPLORE:
         raise ValueError(f"planner.explore={cfg.planner.explore!r} is not one of {EXPLORE}.")
     scale = cfg.planner.explore_scale
@@ -448,7 +451,7 @@ def run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
     model_loss = CausalWorldModelLoss(world_model)
     loss_module = FiniteLossGuard(model_loss, on_failure=on_nonfinite)
     optimizer = torch.optim.Adam(world_model.param_groups(cfg.model.lr))
-    policy = EpsilonGreedyPlanner(planner, eps=cfg.planner.epsilon)
+    policy = egreedy = EpsilonGreedyPlanner(planner, eps=cfg.planner.epsilon)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.model.buffer_size), batch_size=cfg.model.batch_size)
     if cfg.planner.explore == "similarity":
         # Directed exploration of the goal's rare events, while collecting only (not the paper's).
@@ -472,6 +475,11 @@ def run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
     if event_replay:
         # rare goal events appended to every fitting batch (not the paper's; README "Crash")
         EventReplayHook(buffer, world_model.layout, planner.env.goal_nodes, per_batch=event_replay).register(trainer)
+    random_until = int(cfg.planner.get("random_until_events", 0) or 0)
+    if random_until:
+        # uniform random actions until the buffer holds that many goal events (not the paper's; README "Crash")
+        RandomUntilEventsHook(egreedy, buffer, world_model.layout, planner.env.goal_nodes,
+                              min_events=random_until).register(trainer)
     hard_replay = int(cfg.model.get("hard_replay", 0) or 0)
     if hard_replay:
         # each node's worst-fit transitions appended to every fitting batch (not the paper's; README "Crash")

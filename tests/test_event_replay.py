@@ -1,11 +1,14 @@
-"""EventReplayHook and HardExampleReplayHook: rare goal events / worst-fit transitions appended to every model-fitting batch."""
+"""EventReplayHook and HardExampleReplayHook: rare goal events / worst-fit transitions appended to every model-fitting batch;
+RandomUntilEventsHook: uniform random collection until the buffer holds a first goal event."""
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_grader import CausalGraph, CausalWorldModel, CausalWorldModelLoss, Node, NodeLayout
-from torchrl_grader.trainers import EventReplayHook, HardExampleReplayHook
+from torchrl_grader import CausalModelEnv, RandomShootingPlanner
+from torchrl_grader.modules import EpsilonGreedyPlanner
+from torchrl_grader.trainers import EventReplayHook, HardExampleReplayHook, RandomUntilEventsHook
 
 LAYOUT = NodeLayout([Node("x", 1, kind="continuous"), Node("hit", 2)], [Node("a", 1, kind="continuous")])
 
@@ -202,3 +205,64 @@ def test_hard_example_bad_arguments():
     hook = HardExampleReplayHook(empty, loss)
     hook.refresh()
     assert hook.pool.numel() == 0
+
+
+def _gated_policy(eps=0.3):
+    env = CausalModelEnv(CausalWorldModel(LAYOUT, CausalGraph.full(LAYOUT), hidden_size=4),
+                         action_spec=Bounded(-1.0, 1.0, shape=(1,)), goal_nodes=["hit"])
+    return EpsilonGreedyPlanner(RandomShootingPlanner(env, 2, 8), eps=eps)
+
+
+def test_random_until_events_gates_epsilon_on_the_buffers_event_count():
+    policy = _gated_policy(0.3)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(40), batch_size=8)
+    hook = RandomUntilEventsHook(policy, rb, LAYOUT, ["hit"], min_events=2)
+    assert policy.eps == 1.0 and hook.num_events == 0  # empty buffer: random from the first step
+    quiet = transitions(30, threshold=5.0)
+    rb.extend(quiet)
+    hook()
+    assert policy.eps == 1.0 and hook.num_events == 0
+    one = transitions(5, threshold=5.0)
+    one["next", "observation"][2, 1:] = torch.tensor([0.0, 1.0])
+    rb.extend(one)
+    hook()
+    assert policy.eps == 1.0 and hook.num_events == 1  # below min_events
+    rb.extend(one)
+    hook()
+    assert policy.eps == 0.3 and hook.num_events == 2  # the policy's own epsilon restored
+    assert hook.log() == {"explore_eps": 0.3} and hook.log() is None
+    # a resumed hook carries the epsilon in force
+    other = _gated_policy(0.3)
+    fresh = RandomUntilEventsHook(other, TensorDictReplayBuffer(storage=LazyTensorStorage(4)), LAYOUT, ["hit"])
+    assert other.eps == 1.0
+    fresh.load_state_dict(hook.state_dict())
+    assert other.eps == 0.3 and fresh.num_events == 2
+    # the circular storage drops the events: random again
+    rb.extend(transitions(40, threshold=5.0))
+    hook()
+    assert policy.eps == 1.0 and hook.num_events == 0
+
+
+def test_gated_policy_never_plans_while_random(monkeypatch):
+    policy = _gated_policy(0.0)  # would always plan
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10), batch_size=2)
+    RandomUntilEventsHook(policy, rb, LAYOUT, ["hit"])
+    calls = []
+    monkeypatch.setattr(policy.planner, "forward", lambda td: calls.append(td) or td)
+    td = TensorDict({"observation": transitions(16)["observation"]}, [16])
+    actions = policy(td)["action"]
+    assert not calls and actions.shape == (16, 1) and actions.std() > 0.2  # uniform in [-1, 1]: std 0.58
+
+
+def test_random_until_events_bad_arguments():
+    rb = buffer_of(transitions(10))
+    with pytest.raises(TypeError, match="eps"):
+        RandomUntilEventsHook(object(), rb, LAYOUT, ["hit"])
+    for kwargs, match in ((dict(min_events=0), "min_events"), (dict(min_events=True), "min_events"),
+                          (dict(min_events=1.5), "min_events")):
+        with pytest.raises(ValueError, match=match):
+            RandomUntilEventsHook(_gated_policy(), rb, LAYOUT, ["hit"], **kwargs)
+    with pytest.raises(ValueError, match="state nodes"):
+        RandomUntilEventsHook(_gated_policy(), rb, LAYOUT, ["nope"])
+    with pytest.raises(ValueError, match="categorical"):
+        RandomUntilEventsHook(_gated_policy(), rb, LAYOUT, ["x"])

@@ -91,6 +91,7 @@ def test_unknown_config_key_is_rejected():
     ("eval.final_episodes=0", "eval.final_episodes must be a positive integer"),
     ("planner.num_candidates=-3", "planner.num_candidates must be a positive integer"),
     ("planner.epsilon=2", r"planner.epsilon must lie in \[0, 1\]"),
+    ("planner.random_until_events=-1", r"planner.random_until_events must be an int >= 0"),
     ("model.lr=0", "model.lr must be a positive number"),
     ("checkpoint.every_batches=-1", "checkpoint.every_batches must be an integer >= 0"),
     ("model.kind=transformer", "model.kind='transformer' is not one of"),
@@ -98,6 +99,19 @@ def test_unknown_config_key_is_rejected():
 def test_bad_config_values_fail_at_start(tmp_path, override, match):
     with pytest.raises(ValueError, match=match):
         load_recipe().train(config([override, "logger.wandb=false", f"run_dir={tmp_path}"]))
+
+
+def test_random_until_events_collects_at_random_until_the_buffer_holds_goal_events(tmp_path):
+    # Chemistry's goal nodes change at almost every step: one event is there after the first
+    # batch, so epsilon drops to planner.epsilon (0.4) from the second batch on; a threshold
+    # never reached keeps every batch random.
+    recipe = load_recipe()
+    for until, expect in ((1, 0.4), (10**6, 1.0)):
+        run_dir = tmp_path / str(until)
+        recipe.train(config([*TINY, f"planner.random_until_events={until}", "logger.wandb=false", f"run_dir={run_dir}"]))
+        rows = (run_dir / "csv" / "scalars" / "explore_eps.csv").read_text().split()
+        eps = [float(r.split(",")[1]) for r in rows]
+        assert len(eps) >= 6 and all(e == expect for e in eps), eps
 
 
 @pytest.mark.parametrize("overrides, match", [

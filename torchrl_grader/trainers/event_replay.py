@@ -1,4 +1,5 @@
-"""Trainer hooks that add chosen replay-buffer transitions (rare goal events, the worst-fit ones) to every model-fitting batch."""
+"""Trainer hooks around rare goal events: chosen replay-buffer transitions (the events, the worst-fit ones) added to every
+model-fitting batch, and uniform random collection until the buffer holds a first event."""
 from __future__ import annotations
 
 import logging
@@ -10,7 +11,7 @@ from torchrl.trainers import TrainerHookBase
 
 from ..graph import NodeLayout
 
-__all__ = ["EventReplayHook", "HardExampleReplayHook"]
+__all__ = ["EventReplayHook", "HardExampleReplayHook", "RandomUntilEventsHook"]
 
 log = logging.getLogger(__name__)
 
@@ -254,3 +255,97 @@ class HardExampleReplayHook(_PoolReplayHook):
 
     def register(self, trainer, name: str = "hard_replay"):
         return super().register(trainer, name)
+
+
+class RandomUntilEventsHook(TrainerHookBase):
+    """Uniform random actions while collecting until the replay buffer holds ``min_events`` goal events.
+
+    Why: before the world model has seen a goal event (Crash: a pedestrian hit), a planner that
+    reads the predicted event probability (``planner.reward=expected_dense``) maximises values that
+    differ by noise, and random shooting's argmax over them is a *systematic* policy, not a random
+    one: it can steer away from the event for a long time. Measured on the Crash-I preset with the
+    oracle graph (README "Crash"): seed 2's first hit came at training episode 118, where uniform
+    random actions hit in about 5 % of the episodes (the chance of no hit in 117 such episodes is
+    0.2 %), and the run ended at 2 / 30. Acting uniformly at random (epsilon 1) until the buffer
+    holds ``min_events`` events spends the blind phase on the policy that is known to find the
+    event at the random rate; afterwards the policy's own ``eps`` is restored. Not part of the
+    paper's GRADER; the recipe enables it with ``planner.random_until_events`` (0, the default,
+    leaves the paper's epsilon-greedy planning throughout).
+
+    Events are counted as by :class:`EventReplayHook` (a goal node's value differs between
+    ``"observation"`` and ``("next", "observation")``), over the whole buffer after each
+    collected batch (``post_steps``): events that leave a circular buffer count no more. The
+    epsilon in force is part of :meth:`state_dict`, so a resumed run collects its next batch as the
+    interrupted one would have. Logged after each batch as ``explore_eps``: the epsilon the next
+    batch is collected with.
+
+    Args:
+        policy (EpsilonGreedyPlanner): the collecting policy (its ``eps`` is set by this hook).
+        replay_buffer (ReplayBuffer): the transitions.
+        layout (NodeLayout): their node layout.
+        nodes (sequence of str): the categorical state nodes whose changes are events (the goal nodes).
+
+    Keyword Args:
+        min_events (int): events needed before the planner acts (``>= 1``). Default 1.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> from torchrl_grader import CausalGraph, CausalModelEnv, CausalWorldModel, Node, NodeLayout
+        >>> from torchrl_grader import RandomShootingPlanner
+        >>> from torchrl_grader.modules import EpsilonGreedyPlanner
+        >>> from torchrl_grader.trainers import RandomUntilEventsHook
+        >>> layout = NodeLayout([Node("hit", 2)], [Node("a", 2)])
+        >>> env = CausalModelEnv(CausalWorldModel(layout, CausalGraph.full(layout), hidden_size=8))
+        >>> policy = EpsilonGreedyPlanner(RandomShootingPlanner(env, 2, 8), eps=0.3)
+        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10), batch_size=2)
+        >>> hook = RandomUntilEventsHook(policy, rb, layout, ["hit"])
+        >>> policy.eps
+        1.0
+        >>> obs = torch.tensor([[1., 0.]])
+        >>> _ = rb.extend(TensorDict({"observation": obs, "action": torch.zeros(1, 2),
+        ...                           "next": {"observation": torch.tensor([[0., 1.]])}}, [1]))
+        >>> hook()
+        >>> policy.eps, hook.num_events
+        (0.3, 1)
+    """
+
+    def __init__(self, policy, replay_buffer, layout: NodeLayout, nodes: Sequence[str], *, min_events: int = 1):
+        if not hasattr(policy, "eps"):
+            raise TypeError(f"policy must have an 'eps' attribute (an EpsilonGreedyPlanner), got {type(policy).__name__}.")
+        if isinstance(min_events, bool) or not isinstance(min_events, int) or min_events < 1:
+            raise ValueError(f"min_events must be an int >= 1, got {min_events!r}.")
+        # node validation and the event rule are EventReplayHook's
+        self._events = EventReplayHook(replay_buffer, layout, nodes, per_batch=1)
+        self.policy = policy
+        self.replay_buffer = replay_buffer
+        self.min_events = min_events
+        self.eps_after = float(policy.eps)
+        self.num_events = 0
+        self._pending_log: dict[str, float] = {}
+        self()
+
+    def __call__(self) -> None:
+        """Recounts the buffer's events and sets the policy's epsilon for the next batch."""
+        self._events.refresh()
+        self.num_events = self._events.num_events
+        self.policy.eps = 1.0 if self.num_events < self.min_events else self.eps_after
+        self._pending_log = {"explore_eps": float(self.policy.eps)}
+
+    def log(self, batch: TensorDictBase | None = None) -> dict[str, float] | None:
+        out, self._pending_log = self._pending_log, {}
+        return out or None
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"eps": float(self.policy.eps), "num_events": self.num_events}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.policy.eps = float(state_dict["eps"])
+        self.num_events = int(state_dict["num_events"])
+
+    def register(self, trainer, name: str = "random_until_events"):
+        """Registers the recount after each collected batch (``post_steps``) and its log."""
+        trainer.register_module(name, self)
+        trainer.register_op("post_steps", self)
+        trainer.register_op("post_steps_log", self.log)
