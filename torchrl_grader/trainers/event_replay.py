@@ -270,7 +270,10 @@ class RandomUntilEventsHook(TrainerHookBase):
     holds ``min_events`` events spends the blind phase on the policy that is known to find the
     event at the random rate; afterwards the policy's own ``eps`` is restored. Not part of the
     paper's GRADER; the recipe enables it with ``planner.random_until_events`` (0, the default,
-    leaves the paper's epsilon-greedy planning throughout).
+    leaves the paper's epsilon-greedy planning throughout). Measured with ``min_events=1`` on the
+    Crash-I preset's five seeds (README "Crash"): 18.0 % with the discovered graph against 39.3 %
+    without (the first hit came earlier on one seed, later on two); with the oracle graph 73.3 %
+    against 52.2 % on seeds 1-3. Off by default for that reason.
 
     Events are counted as by :class:`EventReplayHook` (a goal node's value differs between
     ``"observation"`` and ``("next", "observation")``), over the whole buffer after each
