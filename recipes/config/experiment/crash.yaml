@@ -56,4 +56,6 @@ discovery:
   # crash0 would read nothing and the planner could never foresee a hit (measured: 2 hits in 130
   # episodes, seed 0). Sources with p < 2 x that floor are kept instead: on Crash data with 5 hits
   # kept (4 sets), 15 of the 20 true parents and 1 non-parent (README, "Rare events").
+  # rare_slack=16 (Crash-I, hidden 32, seeds 0-4): 30.0 % vs 39.3 % at 2, though crash0 then had
+  # 4 of its 5 parents on every seed (README, "Crash").
   rare_slack: 2.0
