@@ -7,6 +7,8 @@ defaults:
 
 model:
   hidden_size: 128
+  # The paper's, for hidden 128. With the CPU protocol's model.hidden_size=32, model.lr=0.0003 did
+  # better on Crash-I: 51.3 % vs 39.3 % over seeds 0-4 (README, "Crash"); 3e-4 at hidden 128 not run.
   lr: 0.0001
   buffer_size: 10000
   epochs: 10
