@@ -13,7 +13,7 @@ exploration that keeps a command for a while reach the crash more often?): ``hol
 uniform action every ``K`` steps and keeps it; ``colored:BETA`` draws each episode's sequence from
 a power-law spectrum ``1 / f^BETA`` (1: pink, 2: red), standardised to the uniform law's standard
 deviation and clipped to ``[-1, 1]``. On the parked scene at 20 degrees long correlations crash
-less often than white noise and 3-step holds gain on the training splits only (README,
+less often than white noise and 3-step holds gain on the training splits only (docs/crash.md,
 "Pedestrian steering").
 
     python benchmarks/crash_exploration.py

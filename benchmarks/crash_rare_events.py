@@ -4,7 +4,7 @@ For each data set ``benchmarks/discovery_continuous.crash_transitions(n, seed=s)
 Crash preset's discovery (``conditioning="all"``, ``refine=True``) with no rare-event rule, with
 ``rare_events="keep"`` (every varying source) and with ``rare_events="test"`` (the small
 conditioning sets), and prints ``crash0``'s non-self true parents found, the non-parents kept and the
-graph's SHD (README, "Discovery", "Rare events with continuous nodes"). The rule ``perm`` is
+graph's SHD (docs/discovery.md, "Rare events with continuous nodes"). The rule ``perm`` is
 ``rare_events="test"`` with ``rare_test="permutation"`` (the energy-distance permutation test of
 the rare target's sources), ``either`` the same with ``rare_test="either"`` (a source passes
 either test).
@@ -15,7 +15,7 @@ Fewer or more events than a data set of ``--transitions`` holds (about 1 % hits)
 
 * ``--hits K ...``: keep only ``K`` of the data set's hits (a seeded random choice) and every other
   transition, for each ``K``; with ``--slack S ...`` the rule ``test`` is run with each
-  ``rare_slack`` (the README's table of true parents / non-parents kept at 1-15 hits):
+  ``rare_slack`` (docs/discovery.md's table of true parents / non-parents kept at 1-15 hits):
 
       python benchmarks/crash_rare_events.py --seeds 0 1 2 3 --hits 1 2 5 10 15 --slack 0 1.5 2 --rules test
 

@@ -143,7 +143,7 @@ def main():
                    help="crash: --seeds data sets of --transitions Crash transitions instead of synthetic data")
     p.add_argument("--setting", default="I", help="Crash setting (training split) with --env crash")
     p.add_argument("--scene", default="parked", choices=("parked", "open"),
-                   help="Crash start scene with --env crash (the README's Crash figures before 2026-12-17: open)")
+                   help="Crash start scene with --env crash (docs/crash.md's figures before 2026-12-17: open)")
     p.add_argument("--conditioning", choices=CONDITIONING, default="target",
                    help="conditioning sets of both tests (discover's conditioning=): target = (v_t, a_t) style, "
                         "all = every other source")

@@ -53,7 +53,7 @@ Scene (metres; x along the road, y across it, the ego drives towards +x)
         planner's model (``benchmarks/crash_planning_ceiling.py``, the paper's random shooting
         1000 x 20, test split): the open scene is almost out of reach of random shooting (Crash-I
         0.10 over 10 episodes; uniform random actions crashed in 0 of 1000 episodes), the parked
-        one is not (README, "Crash").
+        one is not (docs/crash.md).
     * **Cars 2 and 3**: like Car 1, on the far carriageway (``-11 <= y <= -5``), starting 0-80 m
       ahead at 2-8 m/s. The median keeps them away from the ego and the pedestrians, and they
       are not in the line-of-sight test (from the near carriageway to a pedestrian on the near

@@ -12,7 +12,7 @@ plus Gaussian noise of std 0.3, otherwise uniform random actions; no planner, so
 compares the model's one-step prediction of the ego's speed change with the env's, grouped by
 which pedestrians the ego sees before the step (:meth:`CrashEnv.seen_pedestrians`). A model that
 never saw a second pedestrian vary shows here whether it brakes for it (Crash-C's composition
-question, README "Crash"). ``--json PATH`` writes the table. ``--instance-pool`` and
+question, docs/crash.md). ``--json PATH`` writes the table. ``--instance-pool`` and
 ``--renormalize`` rebuild the model as ``recipes/retest.py`` does (the same weights pooled over
 the pedestrians; the normalization recomputed from the kept checkpoint's buffer).
 """

@@ -473,16 +473,16 @@ def run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
     rb_hook.register(trainer)  # extend / sample hooks, and the buffer is part of the trainer's state
     event_replay = int(cfg.model.get("event_replay", 0) or 0)
     if event_replay:
-        # rare goal events appended to every fitting batch (not the paper's; README "Crash")
+        # rare goal events appended to every fitting batch (not the paper's; docs/crash.md)
         EventReplayHook(buffer, world_model.layout, planner.env.goal_nodes, per_batch=event_replay).register(trainer)
     random_until = int(cfg.planner.get("random_until_events", 0) or 0)
     if random_until:
-        # uniform random actions until the buffer holds that many goal events (not the paper's; README "Crash")
+        # uniform random actions until the buffer holds that many goal events (not the paper's; docs/crash.md)
         RandomUntilEventsHook(egreedy, buffer, world_model.layout, planner.env.goal_nodes,
                               min_events=random_until).register(trainer)
     hard_replay = int(cfg.model.get("hard_replay", 0) or 0)
     if hard_replay:
-        # each node's worst-fit transitions appended to every fitting batch (not the paper's; README "Crash")
+        # each node's worst-fit transitions appended to every fitting batch (not the paper's; docs/crash.md)
         HardExampleReplayHook(buffer, model_loss, per_batch=hard_replay,
                               per_node=int(cfg.model.get("hard_per_node", 16))).register(trainer)
 
@@ -496,7 +496,7 @@ def run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
         trainer.optim_steps_per_batch = max(1, min(cfg.model.max_optim_steps, steps))
         if normalize and len(buffer) >= 2:
             # continuous nodes: input and residual-output statistics of the whole buffer, refreshed
-            # before every fit as data arrive (model.normalize; README "Crash")
+            # before every fit as data arrive (model.normalize; docs/crash.md)
             data = buffer[:len(buffer)]
             world_model.set_normalization(data["observation"], data["action"], data["next", "observation"])
 

@@ -15,7 +15,7 @@ with the same ``--seed``), prints
   prediction (every dimension of a continuous node, e.g. ``x, y`` of a position; the class of a
   categorical one).
 
-This is how the Crash failure of the event-replay model was found (README, "Crash"): in failed
+This is how the Crash failure of the event-replay model was found (docs/crash.md): in failed
 episodes ``p_goal`` rose to 0.5-0.66 while the pedestrian was still 8-10 m ahead of a braking car.
 """
 from __future__ import annotations

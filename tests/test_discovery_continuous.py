@@ -555,7 +555,7 @@ def test_effect_size_estimates_the_explained_variance_and_min_effect_drops_weak_
 def test_min_effect_removes_misfit_edges_on_crash_data():
     # Deterministic Crash dynamics: any misfit of the restricted model is a significant dependence
     # for a correlated non-parent, but a tiny one. Data sets 0-6, conditioning all + refine + the
-    # rare-event test: mean SHD 16.9 -> 11.7 with min_effect=1e-4 (README, "Effect sizes").
+    # rare-event test: mean SHD 16.9 -> 11.7 with min_effect=1e-4 (docs/discovery.md, "Effect sizes").
     from discovery_continuous import crash_transitions
 
     data, layout, true = crash_transitions(2000, seed=2)

@@ -2,6 +2,7 @@ import doctest
 import importlib
 import os
 import pathlib
+import re
 import subprocess
 import sys
 
@@ -111,3 +112,40 @@ def test_readme_python_blocks_run(tmp_path):
         script.write_text(code)
         res = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=tmp_path)
         assert res.returncode == 0, f"README python block {i} failed:\n{code}\n{res.stderr[-3000:]}"
+
+
+def _project_text_files():
+    for folder in ("torchrl_grader", "envs", "recipes", "benchmarks", "tests", "docs"):
+        for path in sorted((ROOT / folder).rglob("*")):
+            if path.suffix in {".py", ".yaml", ".md"} and path.is_file():
+                yield path
+    yield ROOT / "README.md"
+
+
+def _joined(text):
+    # one line per text, comment markers of continued comment lines dropped
+    return " ".join(re.sub(r"\n\s*(#|//)\s*", " ", text).split())
+
+
+def test_docs_references_resolve():
+    """Every ``docs/<name>.md`` a file cites exists, every relative markdown link resolves, and every
+    ``docs/<name>.md, "Heading"`` citation names a bold paragraph heading or a section of that file."""
+
+    cited = re.compile(r"docs/([\w-]+\.md)(?:'s)?,?\s*\(?\"([^\"]+)\"")
+    problems = []
+    for path in _project_text_files():
+        text = path.read_text()
+        for name in re.findall(r"docs/([\w-]+\.md)", text):
+            if not (ROOT / "docs" / name).is_file():
+                problems.append(f"{path.relative_to(ROOT)} cites missing docs/{name}")
+        for name, heading in cited.findall(_joined(text)):
+            target = ROOT / "docs" / name
+            if target.is_file():
+                doc = " ".join(target.read_text().split())
+                if f"**{heading}" not in doc and f"# {heading}" not in doc:
+                    problems.append(f"{path.relative_to(ROOT)} cites docs/{name}, \"{heading}\": no such heading")
+        if path.suffix == ".md":
+            for link in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", text):
+                if "://" not in link and not (path.parent / link).exists():
+                    problems.append(f"{path.relative_to(ROOT)} links to missing {link}")
+    assert not problems, "\n".join(problems)

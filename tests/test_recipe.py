@@ -168,14 +168,14 @@ def test_conditioning_and_refine_defaults_and_the_crash_preset():
     assert crash.conditioning == "all" and crash.refine is True
     assert config(["+experiment=crash", "discovery.conditioning=target"]).discovery.conditioning == "target"
     assert config([]).discovery.conditioning == "target" and config([]).discovery.refine is False
-    # the collision node: tested with the small sets on the whole buffer's hits (README, "Rare events")
+    # the collision node: tested with the small sets on the whole buffer's hits (docs/discovery.md, "Rare events with continuous nodes")
     assert crash.min_informative == 100 and crash.rare_events == "test" and crash.rare_pool == "buffer"
     assert config([]).discovery.rare_events is None and config([]).discovery.rare_pool == "window"
     assert config([]).discovery.rare_test == "regression" and crash.rare_test == "regression"
     assert config(["+experiment=crash", "discovery.rare_test=permutation"]).discovery.rare_test == "permutation"
     preset = config(["+experiment=crash"])
     assert preset.model.event_replay == 16 and preset.planner.reward == "expected_dense"
-    # the recipes' pedestrians steer up to 20 deg (the env class keeps highway-env's 60; README, "Crash")
+    # the recipes' pedestrians steer up to 20 deg (the env class keeps highway-env's 60; docs/crash.md)
     env = _load("grader").make_env(preset, "train", None, 0)
     assert preset.env.ped_steering == 20 and env._env.unwrapped.ped_steering == 20.0
     assert config(["env=crash"]).env.ped_steering == 20

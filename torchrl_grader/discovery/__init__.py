@@ -257,7 +257,7 @@ def discover(
             value only (samples whose next value is not the most common one after that value), and
             keeps the target's edges from every source that varies in the data: Crash's collision
             node changes only when a pedestrian is hit (about 1 % of the transitions early on), too
-            rarely for the regression test to find any of its five parents (README, "Environments").
+            rarely for the regression test to find any of its five parents (docs/crash.md).
         refine (bool): after the first-level test, test every kept edge ``u -> v`` again with the
             regression test, given the *other kept parents* of ``v`` (a second, PC-style level,
             :func:`refine_edges`), and drop it unless it is still dependent. If the first level
@@ -266,7 +266,7 @@ def discover(
             than a set of every other source does, so fewer edges are kept for dependence that the
             restricted model merely failed to fit. It only removes edges. Layouts with continuous
             nodes (or ``categorical_pairs="regression"``). Measured on Crash with
-            ``conditioning="all"`` (README, "Discovery"): SHD 35 / 36 / 28 -> 26 / 22 / 25 on three data sets.
+            ``conditioning="all"`` (docs/discovery.md): SHD 35 / 36 / 28 -> 26 / 22 / 25 on three data sets.
             Default False.
         rare_events (str, optional): what ``min_informative`` does to a rare categorical target
             (at least one but fewer than ``min_informative`` events) in a layout with continuous
@@ -281,7 +281,7 @@ def discover(
             parent is largely redundant given the others (the car's and the pedestrian's positions and
             velocities meet only together), while the small sets find all 5 (``car1_act``, a
             proxy through the scripted expert, in 2 of 4 data sets, 23-25 hits each); keeping every
-            source instead took an oracle-graph run from 20 / 30 to 2 / 30 (README, "Environments").
+            source instead took an oracle-graph run from 20 / 30 to 2 / 30 (docs/crash.md).
         rare_data (TensorDictBase, optional): more transitions (e.g. a replay buffer's older ones)
             for the rare targets' tests: each is tested on every one of its *events* (next value not
             the most common one after its current value) in ``data`` and ``rare_data``, plus as many
@@ -298,7 +298,7 @@ def discover(
             ``k`` with ``rare_slack * Phi(-sqrt(k / 2)) < eta`` (14 events at slack 2) the level is
             ``eta``. Default 0 (off). Measured on Crash data sets 0-3 with 1 / 2 / 5 / 10 / 15 of
             their hits kept, true parents (of 20) / non-parents kept at slack 2: 10 / 11, 14 / 11,
-            15 / 1, 11 / 0, 15 / 0; without slack 0 / 0 up to 5 hits (README, "Rare events with
+            15 / 1, 11 / 0, 15 / 0; without slack 0 / 0 up to 5 hits (docs/discovery.md, "Rare events with
             continuous nodes").
         rare_test (str): with ``rare_events="test"``, the test of a rare target's sources:
             ``"regression"`` (default; the regression test given the target's current value and the
@@ -311,7 +311,7 @@ def discover(
             (``max(eta, rare_slack / (1 + rare_permutations))``: ``eta`` at the defaults).
             ``"either"``: a source passes if either test passes at its level (the regression
             test's with ``rare_slack``): the slack's guesses while there are one or two events, the
-            permutation test's power from a few more. See :func:`rare_event_pvalues` and README,
+            permutation test's power from a few more. See :func:`rare_event_pvalues` and docs/discovery.md,
             "Rare events with continuous nodes".
         rare_permutations (int): label permutations of ``rare_test="permutation"`` (default 999).
 
@@ -323,7 +323,7 @@ def discover(
             and the chi-square pairs are not affected. ``p < eta`` says that there is a dependence;
             on deterministic dynamics (Crash) any misfit of the restricted model is a "dependence"
             that a correlated non-parent can explain, with n = 2000 at p far below ``eta`` but with
-            a tiny effect. Default 0 (off: the paper's rule). Measured on Crash (README,
+            a tiny effect. Default 0 (off: the paper's rule). Measured on Crash (docs/discovery.md,
             "Discovery", "Effect sizes").
         tied_sources (bool): with tied node groups, the result is ``CausalGraph.tied(sources=True)``:
             an untied target that reads one instance of a tied type reads every instance (Crash's

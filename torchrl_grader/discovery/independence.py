@@ -325,7 +325,7 @@ def interaction_parents(observation, action, next_observation, layout, keep: tor
     false positives: ``w_t`` is an effect of the state at ``t - 1``, so conditioning on it can
     make a non-parent ``u_t`` informative about a true parent through their common history
     (collider bias). This is why the search is opt-in; its effect on false positives is measured
-    in ``tests/test_discovery.py`` and the README ("Discovery").
+    in ``tests/test_discovery.py`` and docs/discovery.md ("Parents that act only together").
 
     Args:
         keep (torch.Tensor): bool ``[M + N, M]``, the edges kept so far.

@@ -27,7 +27,7 @@ here the actions are not held fixed, so a state that steers the policy's action,
 event, can show as a source (the same holds for a state correlated with a true parent, in both
 tests). On Crash data it kept Car 1's position and velocity on one of four data sets at 10-15 hits
 (a hit needs Car 1's cover; the test does not condition on the ego's braking) and Car 3's on one
-learning run's buffer at 14 hits (README, "Rare events with continuous nodes").
+learning run's buffer at 14 hits (docs/discovery.md, "Rare events with continuous nodes").
 
 Cost: the row sums of the ``n x n`` distance matrix of each source (computed in blocks of
 ``block`` rows, never stored whole) and, per permutation, the ``k x k`` distances among the drawn

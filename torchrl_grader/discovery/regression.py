@@ -79,7 +79,7 @@ CONDITIONING = ("target", "all")
 # 29 / 25 / 32 / 22 (2.2-2.6 s), 256 -> 26-38 with block_features 4; block_features 4 instead of 8
 # saved ~0.4 s but raised the false-positive rate at n = 2000 to 2.3 % (above the 2 % bound).
 # 384 keeps SHD below FCIT's (33-37 on those sets) at >= 100x its speed; on the held-out sets 4-6:
-# SHD 26 / 22 / 25 vs FCIT 33 / 35 / 39, 113x (README, "Discovery").
+# SHD 26 / 22 / 25 vs FCIT 33 / 35 / 39, 113x (docs/discovery.md, "Continuous and mixed nodes").
 FEATURE_DEFAULTS = {
     "target": {"z_features": 128, "z_per_sample": 16, "bandwidth": 1.0, "block_features": 0},
     "all": {"z_features": 384, "z_per_sample": 4, "bandwidth": 1.0, "block_features": 8},

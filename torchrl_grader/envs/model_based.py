@@ -65,7 +65,7 @@ class CausalModelEnv(ModelBasedEnvBase):
       reaches the goal: a model that has seen a rare goal event a few times already gives it a
       higher probability in the right context, which can draw a planner there. ``expected_dense``
       also credits each goal node on its own (one of two doors open), which ``expected_sparse``
-      does not. Goal nodes must be categorical. Measured on Unlock (README, "Unlock results"),
+      does not. Goal nodes must be categorical. Measured on Unlock (docs/unlock.md),
       ``expected_sparse`` (and ``expected_dense`` together with an exploration bonus) gave no
       consistent gain over ``dense``, so no preset uses them.
 

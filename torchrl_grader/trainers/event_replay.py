@@ -68,7 +68,7 @@ class EventReplayHook(_PoolReplayHook):
     the world model a hit in one batch out of ten, and the cross-entropy of the goal node is then
     minimised by predicting "no hit" everywhere: the model's hit probability on the very contexts
     that produced a hit ends up *below* its average (measured on the oracle-graph Crash-I run,
-    README "Crash"). A random-shooting planner reading such a model sees a flat goal reward and acts
+    docs/crash.md). A random-shooting planner reading such a model sees a flat goal reward and acts
     at random. Replaying the events in every batch (with replacement) keeps them in the fit, so
     the model predicts the event near the contexts where it happened, and a planner reading the
     predicted event probability (``planner.reward=expected_dense``) is drawn there; where the
@@ -162,7 +162,7 @@ class HardExampleReplayHook(_PoolReplayHook):
     node, to every optimisation batch.
 
     Why: in a model-based loop the planner seeks out the states where the model is wrong in its
-    favour. Measured on the oracle-graph Crash-I run with event replay (README "Crash"): in failed
+    favour. Measured on the oracle-graph Crash-I run with event replay (docs/crash.md): in failed
     test episodes the model gave a pedestrian 8-10 m ahead of the braking car a hit probability of
     0.5-0.66 for the next 0.2 s step, and missed the car's braking onset by 0.65 m/s; the planner
     walked the pedestrian into the car's view there, and the car stopped. The env's answer to such
@@ -264,14 +264,14 @@ class RandomUntilEventsHook(TrainerHookBase):
     reads the predicted event probability (``planner.reward=expected_dense``) maximises values that
     differ by noise, and random shooting's argmax over them is a *systematic* policy, not a random
     one: it can steer away from the event for a long time. Measured on the Crash-I preset with the
-    oracle graph (README "Crash"): seed 2's first hit came at training episode 118, where uniform
+    oracle graph (docs/crash.md): seed 2's first hit came at training episode 118, where uniform
     random actions hit in about 5 % of the episodes (the chance of no hit in 117 such episodes is
     0.2 %), and the run ended at 2 / 30. Acting uniformly at random (epsilon 1) until the buffer
     holds ``min_events`` events spends the blind phase on the policy that is known to find the
     event at the random rate; afterwards the policy's own ``eps`` is restored. Not part of the
     paper's GRADER; the recipe enables it with ``planner.random_until_events`` (0, the default,
     leaves the paper's epsilon-greedy planning throughout). Measured with ``min_events=1`` on the
-    Crash-I preset's five seeds (README "Crash"): 18.0 % with the discovered graph against 39.3 %
+    Crash-I preset's five seeds (docs/crash.md): 18.0 % with the discovered graph against 39.3 %
     without (the first hit came earlier on one seed, later on two); with the oracle graph 73.3 %
     against 52.2 % on seeds 1-3. Off by default for that reason.
 

@@ -8,7 +8,7 @@ defaults:
 model:
   hidden_size: 128
   # The paper's, for hidden 128. With the CPU protocol's model.hidden_size=32, model.lr=0.0003 did
-  # better on Crash-I: 51.3 % vs 39.3 % over seeds 0-4 (README, "Crash"); 3e-4 at hidden 128 not run.
+  # better on Crash-I: 51.3 % vs 39.3 % over seeds 0-4 (docs/crash.md); 3e-4 at hidden 128 not run.
   lr: 0.0001
   buffer_size: 10000
   epochs: 10
@@ -21,7 +21,7 @@ model:
   # every fitting batch (EventReplayHook), and the planner reads the predicted hit probability
   # (planner.reward below). Oracle-graph Crash-I, hidden 32, seed 0, 200 episodes, final models
   # re-tested on the same 30 test episodes: 1 / 30 without either (3 hits in the buffer after
-  # 200 episodes), 11 / 30 with both (45 hits); README "Environments", Crash.
+  # 200 episodes), 11 / 30 with both (45 hits); docs/crash.md.
   event_replay: 16
 planner:
   kind: random_shooting
@@ -34,10 +34,10 @@ discovery:
   # Discovery reads the 2000 most recent transitions, not the whole 10000-transition buffer: on
   # Crash data more transitions made the graph worse (SHD with conditioning=all + refine at 512 / 256 features, one data
   # set: 19 at n = 2000, 27 at 4000, 54 at 10000; the first 2000 of the 10000: 19), because with
-  # more samples the test detects what the restricted model fails to fit (README, "Discovery").
+  # more samples the test detects what the restricted model fails to fit (docs/discovery.md).
   window: 2000
   # Every candidate edge given all other sources, then every kept edge again given the target's
-  # other kept parents (README, "Discovery"). On benchmark Crash data (2 x 2000 transitions) the
+  # other kept parents (docs/discovery.md). On benchmark Crash data (2 x 2000 transitions) the
   # SHD was 84 with the (v_t, a_t) sets of conditioning=target; with conditioning=all and refine on
   # top, at the default feature sizes, 35 / 36 / 28 after the first level and 26 / 22 / 25 after
   # refine on three data sets (FCIT: 33 / 35 / 39). conditioning=all alone has a 3.4 % false-positive
@@ -57,7 +57,7 @@ discovery:
   # Below ~11 hits the test cannot reach eta = 0.01 (its p-value is at least Phi(-sqrt(k / 2))), so
   # crash0 would read nothing and the planner could never foresee a hit (measured: 2 hits in 130
   # episodes, seed 0). Sources with p < 2 x that floor are kept instead: on Crash data with 5 hits
-  # kept (4 sets), 15 of the 20 true parents and 1 non-parent (README, "Rare events").
+  # kept (4 sets), 15 of the 20 true parents and 1 non-parent (docs/discovery.md, "Rare events with continuous nodes").
   # rare_slack=16 (Crash-I, hidden 32, seeds 0-4): 30.0 % vs 39.3 % at 2, though crash0 then had
-  # 4 of its 5 parents on every seed (README, "Crash").
+  # 4 of its 5 parents on every seed (docs/crash.md).
   rare_slack: 2.0

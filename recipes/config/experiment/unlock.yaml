@@ -5,7 +5,7 @@ defaults:
   - override /env: unlock
 
 # The paper does not state its Unlock training budget. With Chemistry's 200 episodes the learning
-# curves were still rising at the end (README, "Unlock results"); 400 episodes (6000 transitions,
+# curves were still rising at the end (docs/unlock.md); 400 episodes (6000 transitions,
 # within the paper's 10000-transition buffer) is this project's Unlock protocol.
 train_episodes: 400
 
@@ -37,9 +37,9 @@ discovery:
   window: 10000
   # The door opens where the agent's row equals the door's row: neither row alone is dependent on
   # the door's next state, so the first-level test misses both; the order-1 interaction search
-  # finds them (README, "Discovery"). Screening stays off: it would remove such pairs' partners.
+  # finds them (docs/discovery.md). Screening stays off: it would remove such pairs' partners.
   interactions: true
-  # Until the door has opened 20 times in the window, keep all of its parents (README, "Rare
+  # Until the door has opened 20 times in the window, keep all of its parents (docs/discovery.md, "Rare
   # events"): the model can then learn the first openings, and the planner goes back for more.
   # Seed 1 of Unlock-I: 5.0 % without, 46.5 % with (seed 0 of Unlock-C: 0.5 % -> 70.5 %).
   min_informative: 20
