@@ -187,6 +187,26 @@ def test_conditioning_and_refine_defaults_and_the_crash_preset():
     assert config([]).model.event_replay == 0 and config([]).planner.reward == "dense"
 
 
+def test_crash_cpu_preset_is_the_crash_preset_with_the_cpu_protocol():
+    from omegaconf import OmegaConf
+
+    def flat(cfg, prefix=""):
+        out = {}
+        for key, value in cfg.items():
+            out.update(flat(value, f"{prefix}{key}.") if isinstance(value, dict) else {f"{prefix}{key}": value})
+        return out
+
+    cpu = flat(OmegaConf.to_container(config(["+experiment=crash_cpu"])))
+    paper = flat(OmegaConf.to_container(config(["+experiment=crash"])))
+    changed = {key for key in cpu.keys() | paper.keys() if cpu.get(key) != paper.get(key)}
+    assert changed == {"model.hidden_size", "model.lr", "eval.every_episodes", "eval.episodes", "eval.final_episodes"}
+    assert (cpu["model.hidden_size"], cpu["model.lr"]) == (32, 3e-4) and paper["model.hidden_size"] == 128
+    assert (cpu["eval.every_episodes"], cpu["eval.episodes"], cpu["eval.final_episodes"]) == (50, 10, 30)
+    # still overridable, like every preset
+    assert config(["+experiment=crash_cpu", "model.lr=0.0001"]).model.lr == 1e-4
+    assert config(["+experiment=crash_cpu", "env.setting=C"]).env.setting == "C"
+
+
 def test_tiny_run_on_crash_discovers_a_mixed_graph(tmp_path):
     """Crash: continuous state and action nodes, the regression independence test in the discovery
     hook, random shooting in the Bounded action box."""
