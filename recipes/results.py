@@ -4,6 +4,8 @@
     python recipes/results.py --preset full --workers 8       # the paper's protocol (days on a CPU)
     python recipes/results.py --methods grader pets --tasks Stack-I Stack-C --seeds 0 1
     python recipes/results.py --preset small --table-only     # re-read finished runs, rewrite tables
+    python recipes/results.py --tasks Crash-I Crash-S Crash-C --methods grader true random \
+        --experiment crash=crash_cpu --out runs/results/crash_cpu --results results/crash_cpu   # Crash, CPU protocol
     python recipes/results.py --preset full --backend ray --ray-address auto --workers 64   # on a Ray cluster
 
 Every method is a recipe built from the same components (env wrappers, planner, evaluation,
@@ -101,10 +103,11 @@ PRESETS = {
 }
 
 
-def task_overrides(task: str, script: str) -> list[str]:
+def task_overrides(task: str, script: str, experiment: str | None = None) -> list[str]:
     """Hydra overrides that select ``task`` for ``script``. ``grader.py`` takes the per-env
-    experiment presets (the paper's hyper-parameters for that env); the model-free recipes pick
-    their per-env values themselves from ``env=<name>``."""
+    experiment presets (the paper's hyper-parameters for that env: ``+experiment=<env>``, or
+    ``experiment`` when given, e.g. ``crash_cpu``); the model-free recipes pick their per-env values
+    themselves from ``env=<name>``."""
     if task.startswith("Chemistry-"):
         _, split, graph = task.split("-")
         setting, n = ("I", 10) if split == "ID" else ("S", 5)
@@ -112,7 +115,7 @@ def task_overrides(task: str, script: str) -> list[str]:
     env, setting = task.split("-")
     env = env.lower()
     if script == "grader.py":
-        return [f"+experiment={env}", f"env.setting={setting}"]
+        return [f"+experiment={experiment or env}", f"env.setting={setting}"]
     return [f"env={env}", f"env.setting={setting}"]
 
 
@@ -121,13 +124,14 @@ class Job:
     task: str
     method: str
     seed: int
+    experiment: str | None = None  # grader.py's preset for the task's env family (default: the family's own)
 
     def run_dir(self, out: pathlib.Path) -> pathlib.Path:
         return out / self.task / self.method / f"seed{self.seed}"
 
     def command(self, out: pathlib.Path, overrides: list[str]) -> list[str]:
         script, method_overrides = METHODS[self.method]
-        selection = [*method_overrides, *task_overrides(self.task, script)]
+        selection = [*method_overrides, *task_overrides(self.task, script, self.experiment)]
         if self.task.startswith("Stack-") and self.method not in TIED_STACK_METHODS:
             selection.append("env.tied_slots=false")
         return [sys.executable, str(RECIPES / script), *selection, f"seed={self.seed}",
@@ -156,6 +160,26 @@ def applicable(script: str, selection: list[str], overrides: list[str]) -> list[
         if o.startswith("+") or OmegaConf.select(cfg, name, default="__absent__") != "__absent__":
             keep.append(o)
     return keep
+
+
+def parse_experiments(parser: argparse.ArgumentParser, items: list[str]) -> dict[str, str]:
+    """``["crash=crash_cpu"]`` -> ``{"crash": "crash_cpu"}``, checked: the family has a preset of its
+    own (``stack``, ``unlock``, ``crash``) and the named preset exists."""
+    families = sorted({t.split("-")[0].lower() for t in MAIN_TASKS})
+    chosen = {}
+    for item in items:
+        env, sep, name = item.partition("=")
+        if not sep or not env or not name:
+            parser.error(f"--experiment: expected ENV=PRESET (e.g. crash=crash_cpu), got {item!r}")
+        if env not in families:
+            parser.error(f"--experiment: unknown env family {env!r}; expected one of {families}")
+        if not (RECIPES / "config" / "experiment" / f"{name}.yaml").exists():
+            known = sorted(f.stem for f in (RECIPES / "config" / "experiment").glob("*.yaml"))
+            parser.error(f"--experiment: no preset {name!r} in recipes/config/experiment; known: {known}")
+        if env in chosen:
+            parser.error(f"--experiment: {env!r} given twice")
+        chosen[env] = name
+    return chosen
 
 
 def run_job(job: Job, out: pathlib.Path, command: list[str]) -> dict:
@@ -475,6 +499,9 @@ def main(argv=None):
                    help="Ray cluster to join ('auto', or host:port); default: start a local Ray instance")
     p.add_argument("--out", type=pathlib.Path, help="run folders (default runs/results/<preset>)")
     p.add_argument("--results", type=pathlib.Path, help="tables and plots (default results/<preset>)")
+    p.add_argument("--experiment", dest="experiments", nargs="+", default=[], metavar="ENV=PRESET",
+                   help="another recipes/config/experiment preset for an env family's grader.py runs, e.g. "
+                        "--experiment crash=crash_cpu (the CPU protocol of the README's Crash table)")
     p.add_argument("--table-only", action="store_true", help="do not run anything, re-read finished runs")
     p.add_argument("--set", dest="overrides", nargs="+", default=[], metavar="KEY=VALUE",
                    help="Hydra overrides for every run (after the preset's), e.g. --set eval.final_episodes=50")
@@ -492,6 +519,7 @@ def main(argv=None):
                         if o.startswith("method=") and not (RECIPES / "config" / "method" / f"{o.split('=')[1]}.yaml").exists()})
     if missing:
         p.error(f"recipes missing for the selected methods: {missing}")
+    experiments = parse_experiments(p, args.experiments)
     methods = [m for m in METHODS if m in methods]
     tasks = [t for t in TASKS if t in tasks]
     pairs = list(itertools.product(tasks, methods))
@@ -504,7 +532,7 @@ def main(argv=None):
     results = args.results or ROOT / "results" / args.preset
     failures = 0
     if not args.table_only:
-        jobs = [Job(t, m, s) for (t, m), s in itertools.product(pairs, seeds)]
+        jobs = [Job(t, m, s, experiments.get(t.split("-")[0].lower())) for (t, m), s in itertools.product(pairs, seeds)]
         t0 = time.time()
         if args.backend == "ray":
             try:
@@ -523,9 +551,11 @@ def main(argv=None):
         protocol = (f"Re-read from the finished runs in `{out}` (`--table-only`): methods {methods}, tasks {tasks}, "
                     f"seeds {seeds}; each run's protocol is its own `config.yaml`. {common}")
     else:
+        chosen = "".join(f", grader.py's `{env}` tasks with `+experiment={name}`" for env, name in experiments.items())
+        flag = "".join(f" --experiment {env}={name}" for env, name in experiments.items())
         protocol = (f"Preset `{args.preset}`: methods {methods}, tasks {tasks}, seeds {seeds}, overrides "
-                    f"{overrides or 'none'} (each recipe's defaults otherwise); {common} Produced by "
-                    f"`python recipes/results.py --preset {args.preset}`.")
+                    f"{overrides or 'none'} (each recipe's defaults otherwise{chosen}); {common} Produced by "
+                    f"`python recipes/results.py --preset {args.preset}{flag}`.")
     print(write_results(out, results, methods, tasks, protocol))
     return 1 if failures else 0
 

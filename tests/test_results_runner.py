@@ -101,6 +101,23 @@ def test_task_overrides():
                                                                          "env.graph=jungle"]
 
 
+def test_another_experiment_preset_for_one_env_family(tmp_path, capsys):
+    """``--experiment crash=crash_cpu`` swaps grader.py's Crash preset and nothing else."""
+    runner = load_runner()
+    assert runner.task_overrides("Crash-C", "grader.py", "crash_cpu") == ["+experiment=crash_cpu", "env.setting=C"]
+    assert runner.task_overrides("Crash-C", "sac.py", "crash_cpu") == ["env=crash", "env.setting=C"]
+    parser = runner.argparse.ArgumentParser()
+    assert runner.parse_experiments(parser, ["crash=crash_cpu"]) == {"crash": "crash_cpu"}
+    cmd = runner.Job("Crash-I", "true", 0, "crash_cpu").command(tmp_path, ["model.hidden_size=16"])
+    assert "+experiment=crash_cpu" in cmd and "graph_mode=true" in cmd and "model.hidden_size=16" in cmd
+    assert "+experiment=crash" not in cmd
+    for bad, message in ((["crash"], "expected ENV=PRESET"), (["chemistry=crash_cpu"], "unknown env family"),
+                         (["crash=nope"], "no preset 'nope'"), (["crash=crash_cpu", "crash=crash"], "given twice")):
+        with pytest.raises(SystemExit):
+            runner.main(["--table-only", "--tasks", "Crash-I", "--out", str(tmp_path), "--experiment", *bad])
+        assert message in capsys.readouterr().err
+
+
 def test_ray_backend_runs_a_two_trial_sweep_on_a_local_ray_instance(tmp_path):
     ray = pytest.importorskip("ray")
     runner = load_runner()
