@@ -8,7 +8,7 @@ defaults:
 model:
   hidden_size: 128
   # The paper's, for hidden 128. At hidden 32 model.lr=0.0003 did better (Crash-I 51.3 vs 39.3 %,
-  # Crash-C 46.0 vs 16.0 % over seeds 0-4; Crash-S 55.6 vs 73.3 % over seeds 0-2; docs/crash.md):
+  # Crash-S 62.7 vs 54.0 %, Crash-C 46.0 vs 16.0 %, each over seeds 0-4; docs/crash.md):
   # the CPU preset +experiment=crash_cpu uses it. 3e-4 at hidden 128 not run.
   lr: 0.0001
   buffer_size: 10000
