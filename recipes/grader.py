@@ -155,6 +155,9 @@ def validate(cfg: DictConfig) -> None:
     if "discovery" in cfg and cfg.discovery.get("oracle_columns", None) and cfg.graph_mode != "discovered":
         raise ValueError(f"discovery.oracle_columns={list(cfg.discovery.oracle_columns)} patches discovered graphs; "
                          f"it needs graph_mode=discovered, got {cfg.graph_mode!r}.")
+    if "discovery" in cfg and cfg.discovery.get("hold_parents", None) and cfg.graph_mode != "discovered":
+        raise ValueError(f"discovery.hold_parents={list(cfg.discovery.hold_parents)} holds discovered parent sets; "
+                         f"it needs graph_mode=discovered, got {cfg.graph_mode!r}.")
     if cfg.model.kind not in MODEL_KINDS:
         raise ValueError(f"model.kind={cfg.model.kind!r} is not one of {MODEL_KINDS}.")
     if cfg.planner.kind not in PLANNERS:
@@ -519,6 +522,7 @@ def run_training(cfg, run_dir, train_env, test_env, world_model, planner, graph,
             min_effect=float(cfg.discovery.get("min_effect", 0.0)),
             oracle_columns=list(cfg.discovery.get("oracle_columns", None) or ()),
             tied_sources=cfg.discovery.get("tied_sources", False),
+            hold_parents=list(cfg.discovery.get("hold_parents", None) or ()),
         )
         discovery.register(trainer)
 

@@ -117,8 +117,10 @@ def test_random_until_events_collects_at_random_until_the_buffer_holds_goal_even
 @pytest.mark.parametrize("overrides, match", [
     (["graph_mode=full", "discovery.oracle_columns=[ego_vel]"], "needs graph_mode=discovered, got 'full'"),
     (["discovery.oracle_columns=[ego_vel]"], r"oracle_columns \['ego_vel'\] are not state nodes"),
+    (["graph_mode=true", "discovery.hold_parents=[obj0]"], "hold_parents=\\['obj0'\\] holds discovered parent sets"),
+    (["discovery.hold_parents=[crash0]"], r"hold_parents \['crash0'\] are not state nodes"),
 ])
-def test_oracle_columns_are_checked_at_start(tmp_path, overrides, match):
+def test_discovery_node_lists_are_checked_at_start(tmp_path, overrides, match):
     with pytest.raises(ValueError, match=match):
         load_recipe().train(config([*overrides, "logger.wandb=false", f"run_dir={tmp_path}"]))
 

@@ -68,6 +68,53 @@ def test_hook_runs_every_k_episodes_on_recent_window_and_removes_edges():
     assert hook.last_metrics["shd"] == 1.0
 
 
+def two_node_batch(n, x_reads_a: bool, y_reads_a: bool, seed: int):
+    # x' = a and / or y' = a, else fresh noise; 10-step episodes.
+    g = torch.Generator().manual_seed(seed)
+    x, y, a, nx, ny = (torch.randint(2, (n,), generator=g) for _ in range(5))
+    oh = lambda v: torch.nn.functional.one_hot(v, 2).float()
+    done = torch.zeros(n, 1, dtype=torch.bool)
+    done[9::10] = True
+    nxt = torch.cat([oh(a if x_reads_a else nx), oh(a if y_reads_a else ny)], -1)
+    return TensorDict({"observation": torch.cat([oh(x), oh(y)], -1), "action": oh(a),
+                       ("next", "observation"): nxt, ("next", "done"): done}, [n])
+
+
+def test_hook_hold_parents_keeps_found_parents_of_the_named_nodes_only():
+    # Both x and y read a in the first window, neither in the later ones: without hold_parents
+    # both edges go; with hold_parents=["x"] a -> x stays and a -> y goes. The first discovery
+    # replaces the initial full graph (it is not held), so x gets no spurious parent.
+    layout = NodeLayout([Node("x", 2), Node("y", 2)], [Node("a", 2)])
+    results = {}
+    for held in ((), ("x",)):
+        graph = CausalGraph.full(layout)
+        rb = TensorDictReplayBuffer(storage=LazyTensorStorage(1000))
+        hook = CausalDiscoveryHook(rb, graph, every_episodes=20, window=200, hold_parents=held)
+        history = []
+        for i, dependent in enumerate((True, True, False, False, False, False)):
+            batch = two_node_batch(100, dependent, dependent, seed=i)
+            rb.extend(batch)
+            hook(batch)
+            if i % 2:
+                history.append(sorted(graph.edges()))
+        assert hook.num_discoveries == 3
+        assert history[0] == [("a", "x"), ("a", "y")]
+        results[held] = history[-1]
+        if held:  # the state dict carries the held graph; a reloaded hook keeps holding it
+            other_graph = CausalGraph.full(layout)
+            other = CausalDiscoveryHook(rb, other_graph, every_episodes=20, window=200, hold_parents=held)
+            other.load_state_dict(hook.state_dict())
+            other.run_discovery()
+            assert sorted(other_graph.edges()) == [("a", "x")]
+    assert results[()] == []
+    assert results[("x",)] == [("a", "x")]
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10))
+    with pytest.raises(ValueError, match=r"hold_parents \['a'\] are not state nodes"):
+        CausalDiscoveryHook(rb, CausalGraph.full(layout), hold_parents=["a"])
+    with pytest.raises(ValueError, match="got the string 'x'"):
+        CausalDiscoveryHook(rb, CausalGraph.full(layout), hold_parents="x")
+
+
 def test_hook_recent_is_in_write_order_after_wraparound():
     layout = NodeLayout([Node("x", 2)], [Node("a", 2)])
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(8))

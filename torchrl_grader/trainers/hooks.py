@@ -80,6 +80,15 @@ class CausalDiscoveryHook(TrainerHookBase):
             sets cost a learning run its success (``recipes/grader.py discovery.oracle_columns=[ego_vel]``).
             Instances of a tied node type are replaced one by one: name every instance to keep
             them tied. Default ``()``.
+        hold_parents (sequence of str): state nodes whose parent sets only grow: after every
+            discovery each of them keeps the union of its new parents and the ones it had before
+            (the rest of the graph is re-estimated as usual, edges removed as well as added). Meant
+            for the goal node of a rare event (Crash's ``crash0`` / ``crash1``): the planner can
+            aim only at a hit the model foresees, so a parent lost to a window where the test lacks
+            power costs the run its hits (docs/crash.md, Crash-S seed 2), while a wrong extra
+            parent costs the model one more input. The union starts at the hook's first discovery
+            (the graph it was given, e.g. the recipe's initial ``full`` one, is not held), and
+            from then on it is over every discovery's estimate. Default ``()``.
 
     Examples:
         >>> import torch
@@ -125,6 +134,7 @@ class CausalDiscoveryHook(TrainerHookBase):
         min_effect: float = 0.0,
         oracle_columns: Sequence[str] = (),
         tied_sources: bool = False,
+        hold_parents: Sequence[str] = (),
     ):
         if every_episodes < 1:
             raise ValueError(f"every_episodes must be >= 1, got {every_episodes}.")
@@ -159,6 +169,14 @@ class CausalDiscoveryHook(TrainerHookBase):
             unknown = [n for n in self.oracle_columns if n not in names]
             if unknown:
                 raise ValueError(f"oracle_columns {unknown} are not state nodes of the layout; expected some of {names}.")
+        if isinstance(hold_parents, str):
+            raise ValueError(f"hold_parents must be a sequence of state-node names, got the string {hold_parents!r}.")
+        self.hold_parents = tuple(hold_parents)
+        unknown = [n for n in self.hold_parents if n not in graph.layout.state_names]
+        if unknown:
+            raise ValueError(f"hold_parents {unknown} are not state nodes of the layout; expected some of "
+                             f"{graph.layout.state_names}.")
+        self._held = [graph.layout.index(n) for n in self.hold_parents]
         self.every_episodes = every_episodes
         self.window = window
         self.eta = eta
@@ -210,6 +228,11 @@ class CausalDiscoveryHook(TrainerHookBase):
             for name in self.oracle_columns:
                 j = self.graph.layout.index(name)
                 adjacency[:, j] = self.true_graph.adjacency[:, j].to(adjacency.device)
+            estimate = adjacency
+        if self._held and self.num_discoveries > 0:
+            adjacency = (estimate.adjacency if isinstance(estimate, CausalGraph) else estimate).clone()
+            cols = torch.tensor(self._held)
+            adjacency[:, cols] |= self.graph.adjacency[:, cols].to(adjacency.device)
             estimate = adjacency
         self.graph.update_(estimate)
         self.num_discoveries += 1
