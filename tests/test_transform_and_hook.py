@@ -90,16 +90,19 @@ def test_hook_hold_parents_keeps_found_parents_of_the_named_nodes_only():
         graph = CausalGraph.full(layout)
         rb = TensorDictReplayBuffer(storage=LazyTensorStorage(1000))
         hook = CausalDiscoveryHook(rb, graph, every_episodes=20, window=200, hold_parents=held)
-        history = []
+        history, held_log = [], []
         for i, dependent in enumerate((True, True, False, False, False, False)):
             batch = two_node_batch(100, dependent, dependent, seed=i)
             rb.extend(batch)
             hook(batch)
             if i % 2:
                 history.append(sorted(graph.edges()))
+                held_log.append(hook.last_metrics.get("held_edges"))
         assert hook.num_discoveries == 3
         assert history[0] == [("a", "x"), ("a", "y")]
         results[held] = history[-1]
+        # held_edges: edges into the held nodes that the estimate dropped (a -> x at discoveries 2-3)
+        assert held_log == ([0.0, 1.0, 1.0] if held else [None, None, None])
         if held:  # the state dict carries the held graph; a reloaded hook keeps holding it
             other_graph = CausalGraph.full(layout)
             other = CausalDiscoveryHook(rb, other_graph, every_episodes=20, window=200, hold_parents=held)

@@ -88,7 +88,9 @@ class CausalDiscoveryHook(TrainerHookBase):
             power costs the run its hits (docs/crash.md, Crash-S seed 2), while a wrong extra
             parent costs the model one more input. The union starts at the hook's first discovery
             (the graph it was given, e.g. the recipe's initial ``full`` one, is not held), and
-            from then on it is over every discovery's estimate. Default ``()``.
+            from then on it is over every discovery's estimate. Each discovery's metrics then
+            include ``held_edges``: the edges into these nodes that this discovery's estimate
+            dropped and the hold kept. Default ``()``.
 
     Examples:
         >>> import torch
@@ -229,14 +231,19 @@ class CausalDiscoveryHook(TrainerHookBase):
                 j = self.graph.layout.index(name)
                 adjacency[:, j] = self.true_graph.adjacency[:, j].to(adjacency.device)
             estimate = adjacency
+        held = 0
         if self._held and self.num_discoveries > 0:
             adjacency = (estimate.adjacency if isinstance(estimate, CausalGraph) else estimate).clone()
             cols = torch.tensor(self._held)
-            adjacency[:, cols] |= self.graph.adjacency[:, cols].to(adjacency.device)
+            before = self.graph.adjacency[:, cols].to(adjacency.device)
+            held = int((before & ~adjacency[:, cols]).sum())
+            adjacency[:, cols] |= before
             estimate = adjacency
         self.graph.update_(estimate)
         self.num_discoveries += 1
         metrics: dict[str, float] = {"graph_edges": float(self.graph.num_edges), "discovery_samples": float(data.numel())}
+        if self._held:
+            metrics["held_edges"] = float(held)
         if self.true_graph is not None:
             metrics.update({k: float(v) for k, v in self.graph.metrics(self.true_graph).items()
                             if k in ("shd", "precision", "recall", "f1", "accuracy")})
