@@ -14,6 +14,6 @@ rare_slack: 0.0       # with rare_events=test: level max(eta, slack * attainable
 rare_test: regression # with rare_events=test: regression | permutation (energy-distance permutation test of a rare target's sources) | either
 min_effect: 0.0       # regression-tested edges also need this effect size (share of the target's variance; docs/discovery.md)
 tied_sources: false   # an untied target reading one instance of a tied type reads all (docs/crash.md)
-hold_parents: []      # these state nodes' parent sets only grow: union over discoveries (Crash: [crash0,crash1]; docs/crash.md)
+hold_parents: []      # these state nodes' parent sets only grow across discoveries (Crash: [crash0,crash1], 3 seeds tried; docs/crash.md)
 oracle_columns: []    # ablation: these state nodes' parents taken from the true graph after every discovery (docs/crash.md)
 offline_episodes: 100 # random-policy episodes for graph_mode=offline
