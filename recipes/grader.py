@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import GymEnv, TransformedEnv
 from torchrl.record.loggers import CSVLogger, WandbLogger
 from torchrl.trainers import ReplayBufferTrainer, Trainer
@@ -56,7 +56,7 @@ from torchrl_grader import (
 from torchrl_grader.discovery import CONDITIONING
 from torchrl_grader.envs import EventSimilarityBonus, RecordContexts, RoundRobinEnv
 from torchrl_grader.envs.model_based import REWARD_TYPES
-from torchrl_grader.modules import BeamSearchPlanner, CategoricalCEMPlanner, EpsilonGreedyPlanner
+from torchrl_grader.modules import BeamSearchPlanner, BoundedCEMPlanner, CategoricalCEMPlanner, EpsilonGreedyPlanner
 from torchrl_grader.modules.baselines import (
     EnsembleWorldModel,
     ICILWorldModel,
@@ -116,8 +116,9 @@ def build_planner(cfg: DictConfig, model_env):
     pc = cfg.planner
     if pc.kind == "beam":
         return BeamSearchPlanner(model_env, pc.horizon, pc.beam_width, gamma=pc.gamma)
-    if pc.kind == "cem":
-        return CategoricalCEMPlanner(model_env, pc.horizon, pc.num_candidates, gamma=pc.gamma, optim_steps=pc.cem_iterations)
+    if pc.kind == "cem":  # Gaussian CEM in a Bounded action box (Crash), categorical CEM otherwise
+        cls = BoundedCEMPlanner if isinstance(model_env.action_spec, Bounded) else CategoricalCEMPlanner
+        return cls(model_env, pc.horizon, pc.num_candidates, gamma=pc.gamma, optim_steps=pc.cem_iterations)
     return RandomShootingPlanner(model_env, pc.horizon, pc.num_candidates, gamma=pc.gamma)
 
 

@@ -14,7 +14,10 @@ planner's imagined reward (``planner.reward``), ``--instance-pool`` the world mo
 ``--renormalize`` recomputes the model's normalization statistics with the current code
 (``set_normalization``) from the replay buffer of the run's kept checkpoint (``checkpoint.pt``,
 ``checkpoint.keep=true``; its last save, up to ``checkpoint.every_batches`` episodes before the end),
-e.g. to apply the tied-statistics fix of 2026-12-20 to a model trained before it.
+e.g. to apply the tied-statistics fix of 2026-12-20 to a model trained before it. ``--set KEY=VALUE ...``
+overrides keys of the run's config (an unknown key is an error), e.g. another planner on the same model:
+
+    python recipes/retest.py RUN --episodes 30 --set planner.kind=cem planner.num_candidates=250
 """
 from __future__ import annotations
 
@@ -23,6 +26,7 @@ import pathlib
 import sys
 
 import torch
+import yaml
 from omegaconf import OmegaConf
 
 from torchrl_grader import CausalGraph, CausalModelEnv
@@ -33,8 +37,23 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from model_errors import _recipe  # noqa: E402  (loads recipes/grader.py as a module)
 
 
+def _override(cfg, overrides) -> None:
+    """Apply ``KEY=VALUE`` strings (``planner.kind=cem``; the value is read as YAML) to ``cfg``; a key
+    the run's config does not have is an error, not a new key."""
+    for item in overrides or ():
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set takes KEY=VALUE, got {item!r}.")
+        if OmegaConf.select(cfg, key, default=_MISSING) is _MISSING:
+            raise KeyError(f"--set {item!r}: the run's config has no key {key!r}.")
+        OmegaConf.update(cfg, key, yaml.safe_load(value), merge=False)
+
+
+_MISSING = object()
+
+
 def load_run(run_dir, *, seed: int | None = None, reward: str | None = None, instance_pool: str | None = None,
-             renormalize: bool = False):
+             renormalize: bool = False, overrides=()):
     """A finished run's pieces, rebuilt as its final test used them: ``(cfg, test_env, model,
     model_env, planner, layout, seed)``; ``seed`` (default: the run's seed + 10000) seeds the test
     env and torch, ``reward`` overrides ``planner.reward``, ``instance_pool`` ``model.instance_pool``,
@@ -47,6 +66,7 @@ def load_run(run_dir, *, seed: int | None = None, reward: str | None = None, ins
         raise ValueError(f"reward={reward!r} is not one of {REWARD_TYPES}.")
     rec = _recipe()
     cfg = OmegaConf.load(run_dir / "config.yaml")
+    _override(cfg, overrides)
     if reward is not None:
         cfg.planner.reward = reward
     if instance_pool is not None:
@@ -76,10 +96,10 @@ def load_run(run_dir, *, seed: int | None = None, reward: str | None = None, ins
 
 
 def retest(run_dir, episodes: int, *, seed: int | None = None, reward: str | None = None,
-           instance_pool: str | None = None, renormalize: bool = False) -> dict:
+           instance_pool: str | None = None, renormalize: bool = False, overrides=()) -> dict:
     """Success of ``run_dir``'s final model over ``episodes`` test episodes (see the module docstring)."""
     cfg, env, _, _, planner, _, seed = load_run(run_dir, seed=seed, reward=reward, instance_pool=instance_pool,
-                                                renormalize=renormalize)
+                                                renormalize=renormalize, overrides=overrides)
     out = evaluate_success(env, planner, episodes, max_steps=cfg.env.max_steps)
     env.close()
     return {"run": str(run_dir), "reward": cfg.planner.reward, "episodes": episodes, "seed": seed, **out}
@@ -93,12 +113,15 @@ def main():
     p.add_argument("--reward", default=None, choices=REWARD_TYPES)
     p.add_argument("--instance-pool", default=None, choices=("largest", "mean"))
     p.add_argument("--renormalize", action="store_true")
+    p.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="override keys of the runs' config, e.g. planner.kind=cem planner.num_candidates=250")
     args = p.parse_args()
     for run in args.runs:
         r = retest(run, args.episodes, seed=args.seed, reward=args.reward, instance_pool=args.instance_pool,
-                   renormalize=args.renormalize)
+                   renormalize=args.renormalize, overrides=args.set)
         extra = "".join([f", instance_pool {args.instance_pool}" if args.instance_pool else "",
-                         ", renormalized" if args.renormalize else ""])
+                         ", renormalized" if args.renormalize else "",
+                         f", {' '.join(args.set)}" if args.set else ""])
         print(f"{r['run']}: success {r['success_rate']:.3f} over {r['episodes']} test episodes "
               f"(seed {r['seed']}, planner reward {r['reward']}{extra})", flush=True)
 

@@ -9,6 +9,7 @@ from torchrl.modules import CEMPlanner
 
 import grader_envs
 from torchrl_grader import CausalModelEnv, CausalWorldModel, RandomShootingPlanner
+from torchrl_grader.modules import BoundedCEMPlanner
 
 
 @pytest.fixture(scope="module")
@@ -32,11 +33,13 @@ def test_model_env_passes_torchrl_spec_checks(crash):
     assert set(out["next", "reward"].unique().tolist()) <= {-1.0, -0.5, 0.0}  # dense reward over 2 goal nodes
 
 
-@pytest.mark.parametrize("make", ["cem", "random_shooting"])
+@pytest.mark.parametrize("make", ["cem", "bounded_cem", "random_shooting"])
 def test_planners_act_in_the_bounded_box_and_drive_the_real_env(crash, make):
     real, model_env = crash
     if make == "cem":
         planner = CEMPlanner(model_env, planning_horizon=3, optim_steps=2, num_candidates=16, top_k=4)
+    elif make == "bounded_cem":
+        planner = BoundedCEMPlanner(model_env, planning_horizon=3, num_candidates=16, optim_steps=3, top_k=4)
     else:
         planner = RandomShootingPlanner(model_env, planning_horizon=3, num_candidates=32)
     low, high = real.action_spec.space.low, real.action_spec.space.high

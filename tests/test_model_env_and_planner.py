@@ -259,6 +259,49 @@ def test_categorical_cem_finds_optimal_first_action(kind):
         CategoricalCEMPlanner(CounterEnv("bounded"), 2, 10)
 
 
+def test_bounded_cem_one_iteration_is_random_shooting():
+    """optim_steps=1 draws and picks exactly as RandomShootingPlanner (same seed, same action)."""
+    from torchrl_grader.modules import BoundedCEMPlanner
+
+    env, td = CounterEnv("bounded"), TensorDict({"observation": torch.full((8, 1), 1.5)}, [8])
+    torch.manual_seed(3)
+    rs = RandomShootingPlanner(env, planning_horizon=3, num_candidates=40, gamma=0.9)(td.clone())["action"]
+    torch.manual_seed(3)
+    cem = BoundedCEMPlanner(env, planning_horizon=3, num_candidates=40, gamma=0.9, optim_steps=1)(td.clone())["action"]
+    assert torch.equal(rs, cem)
+
+
+def test_bounded_cem_refines_beyond_random_shooting_at_equal_cost():
+    """From x = 2.63 the one-step optimum is a = 0.37 (reward -|x + a - 3|). 4 CEM iterations of 16
+    candidates (64 rollouts) land much closer to it than random shooting with 64 candidates
+    (measured, seed 0: mean error 0.0023 vs 0.0155 over 256 start states), and stay in the box."""
+    from torchrl_grader.modules import BoundedCEMPlanner
+
+    env, td = CounterEnv("bounded"), TensorDict({"observation": torch.full((256, 1), 2.63)}, [256])
+    torch.manual_seed(0)
+    rs = RandomShootingPlanner(env, planning_horizon=1, num_candidates=64)(td.clone())["action"]
+    torch.manual_seed(0)
+    cem = BoundedCEMPlanner(env, planning_horizon=1, num_candidates=16, optim_steps=4, top_k=4)(td.clone())["action"]
+    assert (cem - 0.37).abs().mean() < 0.5 * (rs - 0.37).abs().mean()
+    assert cem.min() >= -1 and cem.max() <= 1
+    # A long horizon towards a far target: the plan's first action is the largest step.
+    far = BoundedCEMPlanner(env, planning_horizon=3, num_candidates=50, optim_steps=3)
+    assert far(TensorDict({"observation": torch.zeros(1)}, []))["action"].item() > 0.7
+
+
+def test_bounded_cem_bad_input():
+    from torchrl_grader.modules import BoundedCEMPlanner
+
+    with pytest.raises(ValueError, match="needs a Bounded action spec, got OneHot"):
+        BoundedCEMPlanner(CounterEnv("onehot"), 2, 10)
+    with pytest.raises(ValueError, match="optim_steps must be >= 1"):
+        BoundedCEMPlanner(CounterEnv("bounded"), 2, 10, optim_steps=0)
+    with pytest.raises(ValueError, match="top_k must lie in"):
+        BoundedCEMPlanner(CounterEnv("bounded"), 2, 10, top_k=11)
+    with pytest.raises(ValueError, match="smoothing must lie in"):
+        BoundedCEMPlanner(CounterEnv("bounded"), 2, 10, smoothing=1.0)
+
+
 class LockEnv(EnvBase):
     """Combination lock: 10 actions, the code 3-1-4-1 opens it (reward 1, done); any wrong digit
     resets the progress. Rewards are 0 until the lock opens, so only a search that keeps distinct

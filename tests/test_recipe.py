@@ -228,6 +228,15 @@ def test_tiny_run_on_crash_discovers_a_mixed_graph(tmp_path):
         before, after, predicted = row["ego_pos"]
         assert len(before) == len(after) == len(predicted) == 2 and after[0] > before[0]  # the ego drives on
         assert all(isinstance(v, int) for v in row["crash0"])
+    # recipes/retest.py --set: the same model planned by Gaussian CEM in the Bounded action box
+    retest = _load("retest")
+    _, env, _, _, planner, _, _ = retest.load_run(tmp_path, overrides=["planner.kind=cem", "planner.cem_iterations=2"])
+    env.close()
+    assert type(planner).__name__ == "BoundedCEMPlanner" and planner.optim_steps == 2
+    with pytest.raises(KeyError, match="no key 'planner.nope'"):
+        retest.load_run(tmp_path, overrides=["planner.nope=1"])
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        retest.load_run(tmp_path, overrides=["planner.kind"])
 
 
 def test_event_replay_adds_the_goal_events_to_the_fitting_batches_and_retest(tmp_path):

@@ -9,7 +9,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules.planners import MPCPlannerBase
 
-__all__ = ["RandomShootingPlanner", "CategoricalCEMPlanner", "BeamSearchPlanner", "EpsilonGreedyPlanner", "SUPPORTED_ACTION_SPECS"]
+__all__ = ["RandomShootingPlanner", "CategoricalCEMPlanner", "BoundedCEMPlanner", "BeamSearchPlanner", "EpsilonGreedyPlanner", "SUPPORTED_ACTION_SPECS"]
 
 SUPPORTED_ACTION_SPECS = (OneHot, Categorical, MultiOneHot, Bounded)
 
@@ -211,6 +211,106 @@ class CategoricalCEMPlanner(RandomShootingPlanner):
             freq = torch.nn.functional.one_hot(elite_idx, n).float().mean(len(batch))  # [*B, H, n]
             target = (1 - self.min_prob) * freq + self.min_prob / n
             probs = self.smoothing * probs + (1 - self.smoothing) * target
+        return best_first
+
+
+class BoundedCEMPlanner(RandomShootingPlanner):
+    """Cross-entropy method for continuous actions in a ``Bounded`` spec.
+
+    The first of ``optim_steps`` iterations is :class:`RandomShootingPlanner`'s: ``num_candidates``
+    sequences drawn uniformly in ``[low, high]`` (with ``optim_steps=1`` it *is* random shooting, the
+    same draws included). Each later iteration samples from one diagonal Gaussian per planning step
+    and action dimension, clipped to the bounds, fitted to the ``top_k`` best sequences of the
+    iteration before (``smoothing`` keeps part of the old mean and std; the std never drops below
+    ``min_std`` times the half-range). Returns the first action of the best sequence seen in any
+    iteration, so the imagined return of the chosen plan is never below random shooting's on the
+    same first draws. Cost: ``optim_steps`` times random shooting's ``num_candidates`` rollouts.
+
+    Differs from TorchRL's ``CEMPlanner``, which starts every call from N(0, 1) regardless of the
+    spec's bounds (projecting the draws onto them), sums rewards undiscounted and returns the
+    mean's first action: here the search starts from the spec's uniform distribution, rewards are
+    discounted with ``gamma`` and masked after ``done`` like :class:`RandomShootingPlanner`'s.
+
+    Args:
+        env, planning_horizon, num_candidates: as :class:`RandomShootingPlanner`; the action spec
+            must be ``Bounded``.
+
+    Keyword Args:
+        optim_steps (int): CEM iterations. Default 4.
+        top_k (int): elites per iteration. Default ``num_candidates // 10``.
+        smoothing (float): weight of the old mean and std in each update, in [0, 1). Default 0.
+        min_std (float): lower bound of the std as a share of the half-range ``(high - low) / 2``,
+            in [0, 1]. Default 0.05.
+        **kwargs: ``reward_key``, ``action_key``, ``gamma``, ``done_key``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_grader import CausalGraph, CausalModelEnv, CausalWorldModel, Node, NodeLayout
+        >>> from torchrl.data import Bounded
+        >>> from torchrl_grader.modules import BoundedCEMPlanner
+        >>> layout = NodeLayout([Node("a", 2)], [Node("u", 1, "continuous")])
+        >>> env = CausalModelEnv(CausalWorldModel(layout, CausalGraph.full(layout), hidden_size=8),
+        ...                      action_spec=Bounded(-1.0, 1.0, shape=(1,)))
+        >>> planner = BoundedCEMPlanner(env, planning_horizon=3, num_candidates=16, optim_steps=2)
+        >>> td = TensorDict({"observation": torch.tensor([1., 0.]), "desired_goal": torch.tensor([0., 1.])}, [])
+        >>> planner(env.reset(td))["action"].shape
+        torch.Size([1])
+    """
+
+    def __init__(self, env: EnvBase, planning_horizon: int, num_candidates: int, *, optim_steps: int = 4,
+                 top_k: int | None = None, smoothing: float = 0.0, min_std: float = 0.05, **kwargs):
+        super().__init__(env, planning_horizon, num_candidates, **kwargs)
+        spec = self.action_spec
+        if not isinstance(spec, Bounded):
+            raise ValueError(f"BoundedCEMPlanner needs a Bounded action spec, got {type(spec).__name__} "
+                             "(CategoricalCEMPlanner plans over OneHot / Categorical actions).")
+        if not spec.dtype.is_floating_point:
+            raise ValueError(f"BoundedCEMPlanner needs a floating-point Bounded spec, got dtype {spec.dtype}.")
+        if optim_steps < 1:
+            raise ValueError(f"optim_steps must be >= 1, got {optim_steps}.")
+        self.top_k = max(1, num_candidates // 10) if top_k is None else top_k
+        if not 1 <= self.top_k <= num_candidates:
+            raise ValueError(f"top_k must lie in [1, num_candidates], got {self.top_k}.")
+        if not (0.0 <= smoothing < 1.0 and 0.0 <= min_std <= 1.0):
+            raise ValueError(f"smoothing must lie in [0, 1) and min_std in [0, 1], got {smoothing} and {min_std}.")
+        self.optim_steps, self.smoothing, self.min_std = optim_steps, smoothing, min_std
+
+    @torch.no_grad()
+    def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
+        batch = tensordict.batch_size
+        nb, c, horizon = len(batch), self.num_candidates, self.planning_horizon
+        low, high = self.action_spec.space.low, self.action_spec.space.high
+        half = (high - low) / 2
+        actions = self.sample_actions(torch.Size([*batch, c, horizon]))  # [*B, C, H, *A]
+        mean = std = None
+        best_ret, best_first = None, None
+        for step in range(self.optim_steps):
+            if step:
+                noise = torch.randn(actions.shape, dtype=actions.dtype, device=actions.device)
+                actions = torch.maximum(torch.minimum(mean.unsqueeze(nb) + std.unsqueeze(nb) * noise, high), low)
+            ret = self.returns(tensordict, actions)
+            choice = self._argmax_random_ties(ret)
+            it_best = ret.max(-1).values
+            first = self._pick(actions.select(nb + 1, 0), choice, nb)
+            if best_first is None:
+                best_ret, best_first = it_best, first
+            else:
+                mask = (it_best > best_ret).reshape(*batch, *([1] * (first.ndim - nb)))
+                best_first = torch.where(mask, first, best_first)
+                best_ret = torch.maximum(best_ret, it_best)
+            if step == self.optim_steps - 1:
+                break
+            elite = ret.topk(self.top_k, dim=-1).indices  # [*B, k]
+            idx = elite.reshape(*elite.shape, *([1] * (actions.ndim - nb - 1)))
+            elites = actions.gather(nb, idx.expand(*elite.shape, *actions.shape[nb + 1:]))  # [*B, k, H, *A]
+            e_mean, e_std = elites.mean(nb), elites.std(nb, correction=0)
+            if mean is None:
+                mean, std = e_mean, e_std
+            else:
+                mean = self.smoothing * mean + (1 - self.smoothing) * e_mean
+                std = self.smoothing * std + (1 - self.smoothing) * e_std
+            std = torch.maximum(std, self.min_std * half)
         return best_first
 
 

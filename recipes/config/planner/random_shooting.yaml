@@ -1,4 +1,4 @@
-kind: random_shooting # random_shooting (the paper's) | cem (CategoricalCEMPlanner) | beam (BeamSearchPlanner)
+kind: random_shooting # random_shooting (the paper's) | cem (CategoricalCEMPlanner; BoundedCEMPlanner for a Bounded action, Crash) | beam (BeamSearchPlanner)
 cem_iterations: 4     # kind=cem: CEM iterations of num_candidates sequences each
 beam_width: 128       # kind=beam: distinct branches kept per depth (cost: horizon x width x n_actions steps)
 horizon: 5
