@@ -129,6 +129,17 @@ class RandomShootingPlanner(MPCPlannerBase):
         return self._pick(actions.select(len(batch) + 1, 0), choice, len(batch))
 
 
+def _cem_top_k(optim_steps: int, top_k: int | None, num_candidates: int) -> int:
+    """The elite count of a CEM planner (default a tenth of the candidates, at least one), after
+    checking ``optim_steps`` and ``top_k``."""
+    if optim_steps < 1:
+        raise ValueError(f"optim_steps must be >= 1, got {optim_steps}.")
+    top_k = max(1, num_candidates // 10) if top_k is None else top_k
+    if not 1 <= top_k <= num_candidates:
+        raise ValueError(f"top_k must lie in [1, num_candidates], got {top_k}.")
+    return top_k
+
+
 class CategoricalCEMPlanner(RandomShootingPlanner):
     """Cross-entropy method over a single categorical action (``OneHot`` or ``Categorical`` spec).
 
@@ -168,11 +179,7 @@ class CategoricalCEMPlanner(RandomShootingPlanner):
         spec = self.action_spec
         if not isinstance(spec, (OneHot, Categorical)):
             raise ValueError(f"CategoricalCEMPlanner needs a OneHot or Categorical action spec, got {type(spec).__name__}.")
-        if optim_steps < 1:
-            raise ValueError(f"optim_steps must be >= 1, got {optim_steps}.")
-        self.top_k = max(1, num_candidates // 10) if top_k is None else top_k
-        if not 1 <= self.top_k <= num_candidates:
-            raise ValueError(f"top_k must lie in [1, num_candidates], got {self.top_k}.")
+        self.top_k = _cem_top_k(optim_steps, top_k, num_candidates)
         if not (0.0 <= smoothing < 1.0 and 0.0 <= min_prob <= 1.0):
             raise ValueError(f"smoothing must lie in [0, 1) and min_prob in [0, 1], got {smoothing} and {min_prob}.")
         self.optim_steps, self.smoothing, self.min_prob = optim_steps, smoothing, min_prob
@@ -267,11 +274,7 @@ class BoundedCEMPlanner(RandomShootingPlanner):
                              "(CategoricalCEMPlanner plans over OneHot / Categorical actions).")
         if not spec.dtype.is_floating_point:
             raise ValueError(f"BoundedCEMPlanner needs a floating-point Bounded spec, got dtype {spec.dtype}.")
-        if optim_steps < 1:
-            raise ValueError(f"optim_steps must be >= 1, got {optim_steps}.")
-        self.top_k = max(1, num_candidates // 10) if top_k is None else top_k
-        if not 1 <= self.top_k <= num_candidates:
-            raise ValueError(f"top_k must lie in [1, num_candidates], got {self.top_k}.")
+        self.top_k = _cem_top_k(optim_steps, top_k, num_candidates)
         if not (0.0 <= smoothing < 1.0 and 0.0 <= min_std <= 1.0):
             raise ValueError(f"smoothing must lie in [0, 1) and min_std in [0, 1], got {smoothing} and {min_std}.")
         self.optim_steps, self.smoothing, self.min_std = optim_steps, smoothing, min_std
