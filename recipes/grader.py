@@ -206,6 +206,19 @@ def validate(cfg: DictConfig) -> None:
         raise ValueError(f"resume must be true or false, got {cfg.resume!r}.")
 
 
+def set_threads(cfg: DictConfig) -> int:
+    """Applies ``cfg.threads``: torch's intra-op threads for this process (``null``: leave torch's
+    default, all cores, or ``OMP_NUM_THREADS`` when set). Several runs side by side on a small CPU
+    each want ``threads=1``: with the default they oversubscribe the cores and run many times slower
+    (measured 10-30x on the 2-core machine, docs/crash.md). Returns the thread count in use."""
+    threads = cfg.get("threads")
+    if threads is not None:
+        if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+            raise ValueError(f"threads must be a positive integer or null (torch's default), got {threads!r}.")
+        torch.set_num_threads(threads)
+    return torch.get_num_threads()
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
@@ -307,7 +320,8 @@ def prepare_run_dir(cfg: DictConfig) -> pathlib.Path:
 
 
 def environment_versions() -> dict:
-    """Versions of what decides a run's numbers: packages, Python, platform, git revision."""
+    """Versions of what decides a run's numbers: packages, Python, platform, git revision, and torch's
+    thread count (it can change the order of floating-point reductions, and it sets the wall time)."""
     import importlib.metadata as md
     import platform
 
@@ -326,11 +340,13 @@ def environment_versions() -> dict:
         git = {"revision": rev.stdout.strip() or None, "dirty": bool(dirty.stdout.strip()) if rev.returncode == 0 else None}
     except (OSError, subprocess.TimeoutExpired):
         git = {"revision": None, "dirty": None}
-    return {"packages": pkgs, "python": platform.python_version(), "platform": platform.platform(), "git": git}
+    return {"packages": pkgs, "python": platform.python_version(), "platform": platform.platform(), "git": git,
+            "torch_threads": torch.get_num_threads()}
 
 
 def train(cfg: DictConfig) -> dict:
     validate(cfg)
+    set_threads(cfg)
     t_start = time.perf_counter()
     run_dir = prepare_run_dir(cfg)
     seed_everything(cfg.seed)

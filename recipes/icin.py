@@ -43,7 +43,7 @@ from torchrl.trainers import ReplayBufferTrainer, Trainer
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from grader import (  # noqa: E402
     EpisodeCounter, _progress_printer, finish_run, make_env, make_logger, prepare_run_dir, seed_everything,
-    train_with_checkpoints, write_outputs,
+    set_threads, train_with_checkpoints, write_outputs,
 )
 
 from torchrl_grader.modules.icin import DAggerPolicy, ExpertPolicy, ICINPolicy  # noqa: E402
@@ -98,6 +98,7 @@ def make_policy(cfg: DictConfig, env, layout) -> ICINPolicy:
 
 def train(cfg: DictConfig) -> dict:
     validate(cfg)
+    set_threads(cfg)
     t_start = time.perf_counter()
     run_dir = prepare_run_dir(cfg)  # also writes config.yaml and versions.json
     seed_everything(cfg.seed)

@@ -106,6 +106,8 @@ def test_per_env_paper_hyper_parameters_are_selected_by_env_name():
     ("sac", "eval.exploration=mean", "eval.exploration must be one of"),
     ("icin", "graph_mode=full", "graph_mode must be 'true'"),
     ("icin", "dagger.beta_decay=1.5", "dagger.beta_decay must lie in"),
+    ("sac", "threads=-2", "threads must be a positive integer or null"),
+    ("icin", "threads=1.5", "threads must be a positive integer or null"),
 ])
 def test_bad_config_values_fail_at_start(tmp_path, method, override, match):
     with pytest.raises(ValueError, match=match):

@@ -25,8 +25,8 @@ def config(overrides):
 
 def test_tiny_run_writes_run_folder_and_wandb_files_and_reproduces(tmp_path):
     run_dir = tmp_path / "run"
-    res = subprocess.run([sys.executable, str(ROOT / "recipes" / "grader.py"), *TINY, f"hydra.run.dir={run_dir}"],
-                         capture_output=True, text=True, cwd=tmp_path)
+    res = subprocess.run([sys.executable, str(ROOT / "recipes" / "grader.py"), *TINY, "threads=1",
+                          f"hydra.run.dir={run_dir}"], capture_output=True, text=True, cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     assert "success rate:" in res.stdout and "SHD" in res.stdout and str(run_dir) in res.stdout
     summary = json.loads((run_dir / "summary.json").read_text())
@@ -39,6 +39,7 @@ def test_tiny_run_writes_run_folder_and_wandb_files_and_reproduces(tmp_path):
     assert len(wandb_runs) == 1
     assert list(wandb_runs[0].glob("run-*.wandb"))[0].stat().st_size > 0
     assert list((run_dir / "csv").rglob("*.csv"))
+    assert json.loads((run_dir / "versions.json").read_text())["torch_threads"] == 1  # threads=1 was applied
 
     # Same seed in another process (this one): identical summary except the wall time.
     again = load_recipe().train(config([*TINY, "logger.wandb=false", f"run_dir={tmp_path / 'again'}"]))
@@ -95,6 +96,8 @@ def test_unknown_config_key_is_rejected():
     ("model.lr=0", "model.lr must be a positive number"),
     ("checkpoint.every_batches=-1", "checkpoint.every_batches must be an integer >= 0"),
     ("model.kind=transformer", "model.kind='transformer' is not one of"),
+    ("threads=0", "threads must be a positive integer or null"),
+    ("threads=true", "threads must be a positive integer or null"),
 ])
 def test_bad_config_values_fail_at_start(tmp_path, override, match):
     with pytest.raises(ValueError, match=match):

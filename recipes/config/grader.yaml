@@ -15,6 +15,7 @@ defaults:
 
 seed: 0
 device: cpu
+threads: null              # torch threads of this process (null: torch's default); 1 for runs side by side
 # discovered (default) | full (a truly full graph) | true (oracle) | offline (discovered once from
 # random-policy data, then frozen) | random_policy (no model: uniform actions, for contrast)
 graph_mode: discovered

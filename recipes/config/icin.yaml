@@ -13,6 +13,7 @@ method: icin
 graph_mode: "true"        # the policy is given the env's true graph (the paper's assumption)
 seed: 0
 device: cpu
+threads: null              # torch threads of this process (null: torch's default); 1 for runs side by side
 train_episodes: 200       # finished training episodes (as recipes/grader.py)
 
 # Appendix, Table "Hyper-parameters of models used in experiments", ICIN rows.

@@ -11,6 +11,7 @@ defaults:
 method: sac
 seed: 0
 device: cpu
+threads: null              # torch threads of this process (null: torch's default); 1 for runs side by side
 train_episodes: 200       # finished training episodes (as recipes/grader.py)
 
 # Appendix, Table "Hyper-parameters of models used in experiments", SAC rows.
